@@ -1,0 +1,248 @@
+"""One dataclass holding every JOPAT hyperparameter, with the paper's values as defaults.
+
+The ``paper`` preset reproduces the hyperparameter table of the paper (appendix,
+``tab:hyperparams``); ``tiny`` keeps every structural choice but shrinks the sizes so the
+whole model trains on 2 CPU cores. Validation in ``__post_init__`` explains each violated
+constraint instead of letting a shape error surface deep inside the model.
+
+Examples:
+    >>> from jopat_rl import JOPATConfig
+    >>> cfg = JOPATConfig.paper()
+    >>> cfg.num_tokens
+    {'action': 19, 'latent': 196, 'track': 250, 'register': 8}
+    >>> JOPATConfig.tiny(variant="action_only").has_track
+    False
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+VARIANTS = ("joint", "latent_only", "track_only", "no_visibility", "action_only")
+TASK_CONDITIONING = ("none", "embedding", "text")
+LATENT_ENCODERS = ("pooled_pixels", "sdxl_vae")
+ENCODER_BACKBONES = ("resnet18", "cnn")
+
+
+@dataclass
+class JOPATConfig:
+    # --- data and representation -------------------------------------------------------
+    image_size: int = 224
+    obs_history: int = 2  # RGB frames o_{t-1:t} fed to the conditioning encoder
+    future_offset: int = 16  # H: the future window is o_{t+H:t+H+1}
+    action_horizon: int = 19  # K
+    track_horizon: int = 19  # H_p
+    executed_prefix: int = 8  # actions executed before replanning
+    action_dim: int = 7
+    state_dim: int = 0  # 0 disables the proprioceptive input (the paper uses none)
+    latent_channels: int = 4
+    latent_frames: int = 2
+    latent_downsample: int = 8  # SDXL VAE: 224x224 -> 28x28
+    latent_patch: tuple[int, int, int] = (2, 2, 2)  # (time, h, w) of the latent Conv3d patchifier
+    track_grid: tuple[int, int] = (25, 25)  # query points H_g x W_g, N = H_g * W_g
+    track_patch: tuple[int, int, int] = (2, 5, 5)  # (time, grid_h, grid_w)
+    # H_p=19 is odd while the time patch is 2: the last track step is replicated this many
+    # times before patchifying and the copies are dropped again at the head (docs/architecture.md).
+    track_time_padding: int = 1
+
+    # --- model ---------------------------------------------------------------------------
+    # "resnet18" (paper, torchvision) or "cnn", a 4-layer GroupNorm CNN that the tiny preset
+    # uses because ResNet-18 backward dominates a 2-core CPU step (0.6 s for 16 frames at 64x64).
+    encoder_backbone: str = "resnet18"
+    encoder_weights: str | None = None  # local file with torchvision ResNet-18 ImageNet weights
+    latent_encoder: str = "pooled_pixels"  # or "sdxl_vae" (needs latent_encoder_path)
+    latent_encoder_path: str | None = None  # local diffusers folder of the SDXL VAE
+    depth: int = 12
+    hidden_dim: int = 768
+    num_heads: int = 12
+    mlp_ratio: float = 4.0
+    num_registers: int = 8
+    dropout: float = 0.0
+    variant: str = "joint"
+
+    # --- task conditioning -----------------------------------------------------------------
+    task_conditioning: str = "none"  # "embedding": learned per task string; "text": frozen text encoder
+    task_names: tuple[str, ...] = ()
+    text_encoder_path: str | None = None  # local Hugging Face folder (task_conditioning="text")
+
+    # --- diffusion -------------------------------------------------------------------------
+    beta_schedule: str = "squaredcos_cap_v2"
+    num_train_timesteps: int = 100
+    num_inference_steps: int = 10
+    prediction_type: str = "epsilon"
+    clip_action: float | None = 1.0  # actions live in [-1, 1] after normalisation
+
+    # --- optimisation ------------------------------------------------------------------------
+    learning_rate: float = 1e-4
+    weight_decay: float = 1e-6
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    batch_size_pretrain: int = 144
+    batch_size_finetune: int = 72
+    lr_schedule_pretrain: str = "constant"
+    lr_schedule_finetune: str = "cosine"
+    warmup_steps: int = 1000
+    lambda_action: float = 1.0
+    lambda_latent: float = 1.0
+    lambda_track: float = 1.0
+    lambda_visibility: float = 1.0
+
+    # ---------------------------------------------------------------------------------------
+    @classmethod
+    def paper(cls, **overrides) -> JOPATConfig:
+        """The configuration of the paper's hyperparameter table."""
+        return cls(**overrides)
+
+    @classmethod
+    def tiny(cls, **overrides) -> JOPATConfig:
+        """Same structure, small enough to train on 2 CPU cores (64x64 frames, 10x10 query grid)."""
+        base = dict(
+            image_size=64,
+            action_dim=4,
+            encoder_backbone="cnn",
+            track_grid=(10, 10),
+            depth=4,
+            hidden_dim=128,
+            num_heads=4,
+            num_registers=4,
+        )
+        base.update(overrides)
+        return cls(**base)
+
+    def replace(self, **changes) -> JOPATConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> JOPATConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"JOPATConfig got unknown fields {sorted(unknown)}")
+        tuples = {f.name for f in dataclasses.fields(cls) if "tuple" in str(f.type)}
+        return cls(**{k: tuple(v) if k in tuples and v is not None else v for k, v in d.items()})
+
+    # --- derived ---------------------------------------------------------------------------
+    @property
+    def has_latent(self) -> bool:
+        return self.variant in ("joint", "latent_only", "no_visibility")
+
+    @property
+    def has_track(self) -> bool:
+        return self.variant in ("joint", "track_only", "no_visibility")
+
+    @property
+    def has_visibility(self) -> bool:
+        return self.variant in ("joint", "track_only")
+
+    @property
+    def latent_size(self) -> int:
+        return self.image_size // self.latent_downsample
+
+    @property
+    def num_track_points(self) -> int:
+        return self.track_grid[0] * self.track_grid[1]
+
+    @property
+    def padded_track_horizon(self) -> int:
+        return self.track_horizon + self.track_time_padding
+
+    @property
+    def num_tokens(self) -> dict[str, int]:
+        lt, lh, lw = self.latent_patch
+        pt, ph, pw = self.track_patch
+        s = self.latent_size
+        latent = (self.latent_frames // lt) * (s // lh) * (s // lw) if self.has_latent else 0
+        track = (
+            (self.padded_track_horizon // pt) * (self.track_grid[0] // ph) * (self.track_grid[1] // pw)
+            if self.has_track
+            else 0
+        )
+        return {"action": self.action_horizon, "latent": latent, "track": track, "register": self.num_registers}
+
+    @property
+    def sequence_length(self) -> int:
+        return sum(self.num_tokens.values())
+
+    # --- validation --------------------------------------------------------------------------
+    def __post_init__(self):
+        # YAML / JSON give lists; the config is hashable and comparable with tuples.
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, list):
+                object.__setattr__(self, f.name, tuple(v))
+        errors = list(self._problems())
+        if errors:
+            raise ValueError("Invalid JOPATConfig:\n  - " + "\n  - ".join(errors))
+
+    def _problems(self):
+        if self.variant not in VARIANTS:
+            yield f"variant={self.variant!r} is not one of {VARIANTS}"
+        if self.task_conditioning not in TASK_CONDITIONING:
+            yield f"task_conditioning={self.task_conditioning!r} is not one of {TASK_CONDITIONING}"
+        if self.encoder_backbone not in ENCODER_BACKBONES:
+            yield f"encoder_backbone={self.encoder_backbone!r} is not one of {ENCODER_BACKBONES}"
+        if self.encoder_weights and self.encoder_backbone != "resnet18":
+            yield "encoder_weights are ResNet-18 ImageNet weights: set encoder_backbone='resnet18'"
+        if self.latent_encoder not in LATENT_ENCODERS:
+            yield f"latent_encoder={self.latent_encoder!r} is not one of {LATENT_ENCODERS}"
+        if self.latent_encoder == "sdxl_vae" and not self.latent_encoder_path:
+            yield "latent_encoder='sdxl_vae' needs latent_encoder_path, a local diffusers AutoencoderKL folder"
+        if self.task_conditioning != "none" and not self.task_names:
+            yield f"task_conditioning={self.task_conditioning!r} needs task_names, the list of task strings"
+        if self.task_conditioning == "text" and not self.text_encoder_path:
+            yield "task_conditioning='text' needs text_encoder_path, a local Hugging Face model folder"
+        if self.beta_schedule != "squaredcos_cap_v2":
+            yield f"beta_schedule={self.beta_schedule!r}: only 'squaredcos_cap_v2' is implemented"
+        if self.prediction_type != "epsilon":
+            yield f"prediction_type={self.prediction_type!r}: only 'epsilon' is implemented"
+        if self.obs_history < 1:
+            yield f"obs_history={self.obs_history} must be at least 1"
+        if self.hidden_dim % self.num_heads:
+            yield f"hidden_dim={self.hidden_dim} is not divisible by num_heads={self.num_heads}"
+        elif (self.hidden_dim // self.num_heads) % 2:
+            yield f"head dim {self.hidden_dim // self.num_heads} must be even"
+        if not 1 <= self.executed_prefix <= self.action_horizon:
+            yield f"executed_prefix={self.executed_prefix} must lie in [1, action_horizon={self.action_horizon}]"
+        if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
+            yield (
+                f"num_inference_steps={self.num_inference_steps} must lie in "
+                f"[1, num_train_timesteps={self.num_train_timesteps}]"
+            )
+        if self.image_size % self.latent_downsample:
+            yield (
+                f"image_size={self.image_size} is not divisible by the latent downsampling "
+                f"{self.latent_downsample} (SDXL VAE: 224 -> 28)"
+            )
+        if self.has_latent:
+            lt, lh, lw = self.latent_patch
+            s = self.latent_size
+            if self.latent_frames % lt:
+                yield f"latent_frames={self.latent_frames} is not divisible by the latent time patch {lt}"
+            if s % lh or s % lw:
+                yield f"latent size {s}x{s} is not divisible by the latent patch ({lh}, {lw})"
+        if self.has_track:
+            pt, ph, pw = self.track_patch
+            gh, gw = self.track_grid
+            if gh % ph or gw % pw:
+                yield f"track_grid={self.track_grid} is not divisible by the track patch grid size ({ph}, {pw})"
+            if self.track_time_padding < 0:
+                yield f"track_time_padding={self.track_time_padding} must be >= 0"
+            elif self.padded_track_horizon % pt:
+                need = math.ceil(self.track_horizon / pt) * pt - self.track_horizon
+                yield (
+                    f"track_horizon={self.track_horizon} + track_time_padding={self.track_time_padding} = "
+                    f"{self.padded_track_horizon} cannot be tiled by the time patch {pt}; "
+                    f"use track_time_padding={need}"
+                )
+            elif self.track_time_padding >= pt:
+                yield f"track_time_padding={self.track_time_padding} must be smaller than the time patch {pt}"
+        for name in ("lambda_action", "lambda_latent", "lambda_track", "lambda_visibility"):
+            if getattr(self, name) < 0:
+                yield f"{name}={getattr(self, name)} must be >= 0"
+
+
+__all__ = ["JOPATConfig", "VARIANTS"]

@@ -1,0 +1,37 @@
+"""TensorDict-ready building blocks of JOPAT."""
+
+from jopat_rl.modules.ddim import DDIMSampler
+from jopat_rl.modules.joint_dit import JointDiT
+from jopat_rl.modules.latent_encoder import (
+    LatentHead,
+    LatentPatchifier,
+    PooledPixelLatentEncoder,
+    SDXLVAELatentEncoder,
+)
+from jopat_rl.modules.normalizer import Normalizer
+from jopat_rl.modules.observation_encoder import ObservationEncoder
+from jopat_rl.modules.policy import JOPATActor, make_jopat_policy, make_policy_transforms
+from jopat_rl.modules.task_encoder import TaskEmbedding, TextTaskEncoder, task_index_of
+from jopat_rl.modules.track_patchifier import TrackHead, TrackPatchifier, VisibilityHead
+from jopat_rl.modules.world_model import JOPATWorldModel
+
+__all__ = [
+    "DDIMSampler",
+    "JointDiT",
+    "LatentHead",
+    "LatentPatchifier",
+    "PooledPixelLatentEncoder",
+    "SDXLVAELatentEncoder",
+    "Normalizer",
+    "ObservationEncoder",
+    "JOPATActor",
+    "make_jopat_policy",
+    "make_policy_transforms",
+    "TaskEmbedding",
+    "TextTaskEncoder",
+    "task_index_of",
+    "TrackHead",
+    "TrackPatchifier",
+    "VisibilityHead",
+    "JOPATWorldModel",
+]

@@ -1,0 +1,186 @@
+"""The JOPAT policy as TorchRL modules: a chunk actor plus receding-horizon execution.
+
+:class:`JOPATActor` reads the frame history (and optional state / task index) from an env
+tensordict and writes an action chunk ``[K, A]`` in raw action units; on request it also
+writes the sampled tracks (pixels), visibility logits and latents. :func:`make_jopat_policy`
+wraps it in torchrl's ``MultiStepActorWrapper(replan_interval=8)``: the model is called
+once, the first 8 actions of the chunk are executed one per env step, then it replans.
+The normalisation statistics live in the world model's buffers, so saving the policy's
+``state_dict`` (or :meth:`JOPATWorldModel.save`) keeps them.
+
+:func:`make_policy_transforms` gives the env-side transforms the policy expects
+(``InitTracker`` for the replanning counter and ``CatFrames`` for ``o_{t-1:t}``).
+
+Examples:
+    >>> import torch
+    >>> from jopat_rl import JOPATConfig
+    >>> from jopat_rl.modules import JOPATWorldModel, make_jopat_policy
+    >>> from tensordict import TensorDict
+    >>> cfg = JOPATConfig.tiny()
+    >>> policy = make_jopat_policy(JOPATWorldModel(cfg))
+    >>> td = TensorDict({"pixels_history": torch.zeros(1, 2, 3, 64, 64, dtype=torch.uint8),
+    ...                  "is_init": torch.ones(1, 1, dtype=torch.bool)}, batch_size=[1])
+    >>> policy(td)["action"].shape
+    torch.Size([1, 4])
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import CatFrames, Compose, InitTracker, UnsqueezeTransform
+from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
+
+from jopat_rl import keys
+from jopat_rl.modules.world_model import JOPATWorldModel
+from jopat_rl.validation import check_finite, require
+
+
+class JOPATActor(TensorDictModuleBase):
+    """``pixels_history [*B, T, 3, H, W]`` (+ ``state``, ``task_index``) -> ``action_chunk [*B, K, A]``.
+
+    Args:
+        world_model: the trained model.
+        return_predictions: also write ``pred_tracks``, ``pred_visibility``, ``pred_latent``.
+        pixels_key, state_key, task_key, action_chunk_key: tensordict keys, to rewire without subclassing.
+        generator: optional ``torch.Generator`` for reproducible sampling.
+    """
+
+    def __init__(
+        self,
+        world_model: JOPATWorldModel,
+        *,
+        return_predictions: bool = False,
+        pixels_key=keys.PIXELS_HISTORY,
+        state_key=keys.STATE,
+        task_key=keys.TASK_INDEX,
+        action_chunk_key=keys.ACTION_CHUNK,
+        generator: torch.Generator | None = None,
+    ):
+        super().__init__()
+        cfg = world_model.cfg
+        self.world_model = world_model
+        self.return_predictions = return_predictions
+        self.generator = generator
+        self.last_output: TensorDictBase | None = None
+        self.pixels_key, self.state_key, self.task_key = pixels_key, state_key, task_key
+        self.action_chunk_key = action_chunk_key
+        self.in_keys = [pixels_key]
+        if cfg.state_dim > 0:
+            self.in_keys.append(state_key)
+        if cfg.task_conditioning != "none":
+            self.in_keys.append(task_key)
+        self.out_keys = [action_chunk_key]
+        if return_predictions:
+            if cfg.has_track:
+                self.out_keys.append(keys.PRED_TRACKS)
+            if cfg.has_visibility:
+                self.out_keys.append(keys.PRED_VISIBILITY)
+            if cfg.has_latent:
+                self.out_keys.append(keys.PRED_LATENT)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        cfg = self.world_model.cfg
+        hint = " (add jopat_rl.modules.make_policy_transforms to the env)"
+        pixels = require(tensordict, self.pixels_key, hint)
+        batch_shape = tensordict.batch_size
+        frame_shape = (cfg.obs_history, 3, cfg.image_size, cfg.image_size)
+        if tuple(pixels.shape[len(batch_shape) :]) != frame_shape:
+            raise ValueError(
+                f"key {self.pixels_key!r}: expected shape {[*batch_shape, *frame_shape]} "
+                f"(batch {list(batch_shape)} + {cfg.obs_history} frames of 3x{cfg.image_size}x{cfg.image_size}), "
+                f"got {list(pixels.shape)}"
+            )
+        flat = lambda x: x.reshape(-1, *x.shape[len(batch_shape) :])  # noqa: E731
+        state = task = None
+        if cfg.state_dim > 0:
+            state = flat(require(tensordict, self.state_key))
+            check_finite(str(self.state_key), state)
+        if cfg.task_conditioning != "none":
+            task = flat(require(tensordict, self.task_key)).reshape(-1)
+        out = self.world_model.predict(flat(pixels), state, task, generator=self.generator)
+        unflat = lambda x: x.reshape(*batch_shape, *x.shape[1:])  # noqa: E731
+        tensordict.set(self.action_chunk_key, unflat(out["action"]))
+        if self.return_predictions:
+            for key, name in _PREDICTIONS:
+                if name in out:
+                    tensordict.set(key, unflat(out[name]))
+        self.last_output = tensordict
+        return tensordict
+
+
+_PREDICTIONS = ((keys.PRED_TRACKS, "track"), (keys.PRED_VISIBILITY, "visibility"), (keys.PRED_LATENT, "latent"))
+
+
+class RecedingHorizonWrapper(MultiStepActorWrapper):
+    """``MultiStepActorWrapper`` that also serves unbatched envs (batch size ``[]``).
+
+    torchrl's wrapper selects the envs to replan with a boolean index, which adds a dim to
+    an unbatched tensordict; here such a tensordict is viewed as a batch of one instead.
+    torchrl's wrapper also keeps only the action chunk of each replanning call; this one
+    carries the actor's predictions (``pred_tracks`` ...) along with the chunk they belong to.
+    """
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if not tensordict.batch_dims:
+            out = self.forward(tensordict.unsqueeze(0))
+            return tensordict.update(out.squeeze(0))
+        self.actor.last_output = None
+        tensordict = super().forward(tensordict)
+        replanned = self.actor.last_output
+        if replanned is not None and self.actor.return_predictions:
+            # Rows whose counter restarted are the ones the actor was just called on.
+            rows = (tensordict.get(self.counter_key) == 1).reshape(tensordict.shape)
+            for key, _ in _PREDICTIONS:
+                new = replanned.get(key, None)
+                if new is None:
+                    continue
+                cached = tensordict.get(key, None)
+                if cached is None:
+                    cached = new.new_zeros(*tensordict.shape, *new.shape[1:])
+                cached = cached.clone()
+                cached[rows] = new
+                tensordict.set(key, cached)
+        return tensordict
+
+
+def make_jopat_policy(
+    world_model: JOPATWorldModel,
+    *,
+    replan_interval: int | None = None,
+    return_predictions: bool = False,
+    action_key=keys.ACTION,
+    **actor_kwargs,
+) -> RecedingHorizonWrapper:
+    """Receding-horizon JOPAT policy: sample ``K`` actions, execute ``replan_interval``, replan.
+
+    ``replan_interval`` defaults to ``cfg.executed_prefix`` (8 in the paper). The env must
+    carry an ``is_init`` entry (torchrl ``InitTracker``), see :func:`make_policy_transforms`.
+    """
+    cfg = world_model.cfg
+    actor = JOPATActor(world_model, return_predictions=return_predictions, **actor_kwargs)
+    return RecedingHorizonWrapper(
+        actor,
+        n_steps=cfg.action_horizon,
+        action_keys=[action_key],
+        chunk_keys=[actor.action_chunk_key],
+        replan_interval=replan_interval or cfg.executed_prefix,
+    )
+
+
+def make_policy_transforms(cfg, pixels_key=keys.PIXELS, out_key=keys.PIXELS_HISTORY) -> Compose:
+    """``InitTracker`` + ``CatFrames(N=obs_history)`` stacking ``[3, H, W]`` frames into ``[T, 3, H, W]``.
+
+    ``CatFrames`` concatenates along an existing dim, so each frame first gets a leading time
+    dim (``UnsqueezeTransform``). On reset ``CatFrames`` repeats the first frame, i.e.
+    ``o_{-1} = o_0``, matching the window convention of the training data.
+    """
+    return Compose(
+        InitTracker(),
+        UnsqueezeTransform(dim=-4, in_keys=[pixels_key], out_keys=[out_key]),
+        CatFrames(N=cfg.obs_history, dim=-4, in_keys=[out_key], out_keys=[out_key], padding="same"),
+    )
+
+
+__all__ = ["JOPATActor", "RecedingHorizonWrapper", "make_jopat_policy", "make_policy_transforms"]

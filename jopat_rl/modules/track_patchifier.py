@@ -1,0 +1,103 @@
+"""Track-as-video encoder E_p and the track decoders D_p (coordinates) and D_v (visibility).
+
+This is new in JOPAT (section 3.2 of the paper). Tracks ``[B, H_p, N, 2]`` in normalised
+image coordinates are laid back on their ``H_g x W_g`` query grid as a 2-channel video
+``[B, 2, H_p, H_g, W_g]`` and patchified with a Conv3d of patch ``(2, 5, 5)``.
+
+The paper's horizon H_p = 19 is odd while the time patch is 2, so the last step is
+replicated ``track_time_padding`` times before the Conv3d (19 + 1 = 20 = 10 x 2) and the
+decoders drop the padded steps again: the diffused variable stays exactly ``[H_p, N, 2]``.
+
+Visibility is an output only: :class:`TrackPatchifier` never sees it, so ground-truth
+occlusion cannot leak into denoising.
+
+Examples:
+    >>> import torch
+    >>> from jopat_rl import JOPATConfig
+    >>> from jopat_rl.modules import TrackPatchifier, TrackHead, VisibilityHead
+    >>> cfg = JOPATConfig.paper()
+    >>> tokens = TrackPatchifier(cfg)(torch.zeros(2, 19, 625, 2))
+    >>> tokens.shape
+    torch.Size([2, 250, 768])
+    >>> TrackHead(cfg)(tokens).shape, VisibilityHead(cfg)(tokens).shape
+    (torch.Size([2, 19, 625, 2]), torch.Size([2, 19, 625]))
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from jopat_rl.config import JOPATConfig
+from jopat_rl.modules.patching import unpatchify_3d
+from jopat_rl.validation import check_shape
+
+
+def tracks_to_grid(tracks: torch.Tensor, grid: tuple[int, int], time_padding: int) -> torch.Tensor:
+    """``[B, T, N, 2] -> [B, 2, T + pad, H_g, W_g]``, the last step replicated ``pad`` times.
+
+    Query point ``n`` sits at grid row ``n // W_g`` and column ``n % W_g`` (row-major).
+    """
+    b, t, n, _ = tracks.shape
+    if time_padding:
+        tracks = torch.cat([tracks, tracks[:, -1:].expand(b, time_padding, n, 2)], dim=1)
+    return tracks.permute(0, 3, 1, 2).reshape(b, 2, t + time_padding, grid[0], grid[1])
+
+
+class TrackPatchifier(nn.Module):
+    """``tracks [B, H_p, N, 2] -> tokens [B, L_p, D]`` (Conv3d, kernel = stride = ``track_patch``)."""
+
+    def __init__(self, cfg: JOPATConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.conv = nn.Conv3d(2, cfg.hidden_dim, kernel_size=cfg.track_patch, stride=cfg.track_patch)
+
+    def forward(self, tracks: torch.Tensor) -> torch.Tensor:
+        cfg = self.cfg
+        check_shape("tracks", tracks, (cfg.track_horizon, cfg.num_track_points, 2))
+        g = tracks_to_grid(tracks, cfg.track_grid, cfg.track_time_padding)
+        return self.conv(g).flatten(2).transpose(1, 2)
+
+
+class _GridHead(nn.Module):
+    """Zero-initialised per-patch linear decoder back onto the (padded) track grid."""
+
+    def __init__(self, cfg: JOPATConfig, channels: int):
+        super().__init__()
+        self.cfg = cfg
+        self.channels = channels
+        pt, ph, pw = cfg.track_patch
+        self.linear = nn.Linear(cfg.hidden_dim, channels * pt * ph * pw)
+        nn.init.zeros_(self.linear.weight)
+        nn.init.zeros_(self.linear.bias)
+
+    def decode(self, tokens: torch.Tensor) -> torch.Tensor:
+        """-> ``[B, H_p, N, channels]`` with the padded steps dropped."""
+        cfg = self.cfg
+        size = (cfg.padded_track_horizon, *cfg.track_grid)
+        x = unpatchify_3d(self.linear(tokens), cfg.track_patch, size)  # b, c, T', gh, gw
+        x = x[:, :, : cfg.track_horizon].flatten(3)  # b, c, H_p, N
+        return x.permute(0, 2, 3, 1)
+
+
+class TrackHead(_GridHead):
+    """D_p: track tokens -> coordinate-noise prediction ``[B, H_p, N, 2]``."""
+
+    def __init__(self, cfg: JOPATConfig):
+        super().__init__(cfg, channels=2)
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        return self.decode(tokens)
+
+
+class VisibilityHead(_GridHead):
+    """D_v: track tokens -> visibility logits ``[B, H_p, N]`` (trained with BCE)."""
+
+    def __init__(self, cfg: JOPATConfig):
+        super().__init__(cfg, channels=1)
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        return self.decode(tokens).squeeze(-1)
+
+
+__all__ = ["TrackPatchifier", "TrackHead", "VisibilityHead", "tracks_to_grid"]

@@ -1,0 +1,207 @@
+"""JOPATWorldModel: the encoders, the JointDiT, the heads and the DDIM sampler in one module.
+
+The diffused variables, in the normalised units the network sees:
+
+=============  ============================  ============================================
+modality       shape                          normalisation
+=============  ============================  ============================================
+``action``     ``[B, K, A]``                  min/max -> [-1, 1] (:class:`Normalizer`)
+``latent``     ``[B, 2, C, h, w]``            frozen target encoder (VAE scaling factor)
+``track``      ``[B, H_p, N, 2]``             pixels -> ``x / image_size * 2 - 1``
+=============  ============================  ============================================
+
+plus the visibility logits ``[B, H_p, N]``, an output of the track tokens only.
+
+Examples:
+    >>> import torch
+    >>> from jopat_rl import JOPATConfig
+    >>> from jopat_rl.modules import JOPATWorldModel
+    >>> model = JOPATWorldModel(JOPATConfig.tiny())
+    >>> frames = torch.randint(0, 256, (2, 2, 3, 64, 64), dtype=torch.uint8)
+    >>> out = model.predict(frames)
+    >>> out["action"].shape, out["track"].shape, out["visibility"].shape
+    (torch.Size([2, 19, 4]), torch.Size([2, 19, 100, 2]), torch.Size([2, 19, 100]))
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+
+import torch
+from torch import nn
+
+from jopat_rl.config import JOPATConfig
+from jopat_rl.modules.ddim import DDIMSampler
+from jopat_rl.modules.joint_dit import JointDiT
+from jopat_rl.modules.latent_encoder import LatentHead, LatentPatchifier, make_latent_encoder
+from jopat_rl.modules.normalizer import Normalizer
+from jopat_rl.modules.observation_encoder import ObservationEncoder
+from jopat_rl.modules.track_patchifier import TrackHead, TrackPatchifier, VisibilityHead
+from jopat_rl.validation import check_shape
+
+_FROZEN_PREFIX = "target_encoder."
+
+
+class JOPATWorldModel(nn.Module):
+    def __init__(self, cfg: JOPATConfig):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.hidden_dim
+        self.obs_encoder = ObservationEncoder(cfg)
+        self.action_norm = Normalizer(cfg.action_dim)
+        if cfg.state_dim > 0:
+            self.state_norm = Normalizer(cfg.state_dim)
+        self.action_in = nn.Sequential(nn.Linear(cfg.action_dim, d), nn.SiLU(), nn.Linear(d, d))
+        self.action_head = nn.Linear(d, cfg.action_dim)
+        nn.init.zeros_(self.action_head.weight)
+        nn.init.zeros_(self.action_head.bias)
+        if cfg.has_latent:
+            self.target_encoder = make_latent_encoder(cfg)
+            self.target_encoder.requires_grad_(False)
+            self.latent_in = LatentPatchifier(cfg)
+            self.latent_head = LatentHead(cfg)
+        if cfg.has_track:
+            self.track_in = TrackPatchifier(cfg)
+            self.track_head = TrackHead(cfg)
+        if cfg.has_visibility:
+            self.visibility_head = VisibilityHead(cfg)
+        self.dit = JointDiT(cfg)
+        self.sampler = DDIMSampler(
+            cfg.num_train_timesteps, cfg.num_inference_steps, clip_sample={"action": cfg.clip_action}
+        )
+
+    # --- shapes ----------------------------------------------------------------------------
+    @property
+    def modalities(self) -> tuple[str, ...]:
+        return self.dit.modalities
+
+    def sample_shapes(self, batch: int) -> dict[str, tuple[int, ...]]:
+        cfg = self.cfg
+        shapes = {"action": (batch, cfg.action_horizon, cfg.action_dim)}
+        if cfg.has_latent:
+            shapes["latent"] = (batch, cfg.latent_frames, cfg.latent_channels, cfg.latent_size, cfg.latent_size)
+        if cfg.has_track:
+            shapes["track"] = (batch, cfg.track_horizon, cfg.num_track_points, 2)
+        return shapes
+
+    # --- encoders -----------------------------------------------------------------------------
+    def encode_observation(self, pixels_history, state=None, task_index=None) -> torch.Tensor:
+        """``c_t`` from the frame history (uint8 or [0, 1] float), raw state and task index."""
+        if state is not None and self.cfg.state_dim > 0:
+            state = self.state_norm.normalize(state.float())
+        return self.obs_encoder(pixels_history, state, task_index)
+
+    @torch.no_grad()
+    def encode_future(self, future_pixels: torch.Tensor) -> torch.Tensor:
+        """Frozen target latents ``[B, F, C, h, w]`` of ``future_pixels [B, F, 3, H, W]``."""
+        cfg = self.cfg
+        check_shape("future_pixels", future_pixels, (cfg.latent_frames, 3, cfg.image_size, cfg.image_size))
+        b = future_pixels.shape[0]
+        z = self.target_encoder(future_pixels.flatten(0, 1))
+        return z.view(b, cfg.latent_frames, *z.shape[1:])
+
+    def normalize_tracks(self, tracks_px: torch.Tensor) -> torch.Tensor:
+        return tracks_px / self.cfg.image_size * 2 - 1
+
+    def denormalize_tracks(self, tracks: torch.Tensor) -> torch.Tensor:
+        return (tracks + 1) / 2 * self.cfg.image_size
+
+    # --- denoiser -------------------------------------------------------------------------------
+    def denoise(
+        self,
+        x: dict[str, torch.Tensor],
+        timesteps: dict[str, torch.Tensor],
+        cond: torch.Tensor,
+        keep: dict[str, torch.Tensor] | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Noise predictions per modality (and ``"visibility"`` logits) for noisy inputs ``x``."""
+        tokens = {"action": self.action_in(x["action"])}
+        if self.cfg.has_latent:
+            tokens["latent"] = self.latent_in(x["latent"])
+        if self.cfg.has_track:
+            tokens["track"] = self.track_in(x["track"])
+        h = self.dit(tokens, cond, timesteps, keep)
+        out = {"action": self.action_head(h["action"])}
+        if self.cfg.has_latent:
+            out["latent"] = self.latent_head(h["latent"])
+        if self.cfg.has_track:
+            out["track"] = self.track_head(h["track"])
+        if self.cfg.has_visibility:
+            out["visibility"] = self.visibility_head(h["track"])
+        return out
+
+    def sample(
+        self,
+        cond: torch.Tensor,
+        fixed: dict[str, torch.Tensor] | None = None,
+        noise: dict[str, torch.Tensor] | None = None,
+        generator: torch.Generator | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """DDIM-sample every modality not in ``fixed`` (normalised units), conditioned on ``cond``.
+
+        ``fixed={"action": a}`` gives forward dynamics: tracks and latents given actions.
+        """
+        fixed = dict(fixed or {})
+        unknown = set(fixed) - set(self.modalities)
+        if unknown:
+            raise KeyError(f"cannot fix {sorted(unknown)}: this variant has modalities {self.modalities}")
+        shapes = self.sample_shapes(cond.shape[0])
+        if noise is None:
+            noise = {
+                m: torch.randn(s, generator=generator, device=cond.device, dtype=cond.dtype)
+                for m, s in shapes.items()
+                if m not in fixed
+            }
+        return self.sampler.sample(lambda xs, ts: self.denoise(xs, ts, cond), noise=noise, fixed=fixed)
+
+    @torch.no_grad()
+    def predict(
+        self,
+        pixels_history: torch.Tensor,
+        state: torch.Tensor | None = None,
+        task_index: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        fixed_action: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Sample in raw units: actions, tracks in pixels, latents, visibility logits."""
+        cond = self.encode_observation(pixels_history, state, task_index)
+        fixed = None if fixed_action is None else {"action": self.action_norm.normalize(fixed_action)}
+        out = self.sample(cond, fixed=fixed, generator=generator)
+        out["action"] = self.action_norm.denormalize(out["action"])
+        if "track" in out:
+            out["track"] = self.denormalize_tracks(out["track"])
+        return out
+
+    # --- persistence ------------------------------------------------------------------------------
+    def trainable_state_dict(self) -> dict[str, torch.Tensor]:
+        """Everything but the frozen target encoder, whose weights live in their own folder."""
+        return {k: v for k, v in self.state_dict().items() if not k.startswith(_FROZEN_PREFIX)}
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Config, weights and normalisation statistics, written atomically (temp file + rename)."""
+        payload = {"config": self.cfg.to_dict(), "state_dict": self.trainable_state_dict()}
+        directory = os.path.dirname(os.path.abspath(path))
+        os.makedirs(directory, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=directory, suffix=".tmp")
+        os.close(fd)
+        try:
+            torch.save(payload, tmp)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, map_location="cpu", **config_overrides) -> JOPATWorldModel:
+        payload = torch.load(path, map_location=map_location, weights_only=False)
+        cfg = JOPATConfig.from_dict({**payload["config"], **config_overrides})
+        model = cls(cfg)
+        missing, unexpected = model.load_state_dict(payload["state_dict"], strict=False)
+        missing = [k for k in missing if not k.startswith(_FROZEN_PREFIX)]
+        if missing or unexpected:
+            raise ValueError(f"checkpoint {path} does not match its config: missing {missing[:5]}, unexpected {unexpected[:5]}")
+        return model
+
+
+__all__ = ["JOPATWorldModel"]

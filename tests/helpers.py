@@ -1,0 +1,49 @@
+"""Synthetic batches with the key layout of jopat_rl.keys, for model-level tests."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDict
+
+from jopat_rl import JOPATConfig
+
+
+def make_batch(cfg: JOPATConfig, batch: int = 4, seed: int = 0, action_free: torch.Tensor | None = None) -> TensorDict:
+    """A structured, learnable batch: each sample has its own image, smooth actions and tracks.
+
+    Visibility is a deterministic function of the sample and the grid position, so a model
+    that memorises the batch can reach ~100% visibility accuracy.
+    """
+    g = torch.Generator().manual_seed(seed)
+    s, k, hp = cfg.image_size, cfg.action_horizon, cfg.track_horizon
+    gh, gw = cfg.track_grid
+    pixels = torch.randint(0, 256, (batch, cfg.obs_history, 3, s, s), generator=g, dtype=torch.uint8)
+    future = torch.randint(0, 256, (batch, cfg.latent_frames, 3, s, s), generator=g, dtype=torch.uint8)
+    phase = torch.rand(batch, 1, 1, generator=g) * 2 * math.pi
+    steps = torch.linspace(0, 1, k).view(1, k, 1)
+    dims = torch.arange(cfg.action_dim).view(1, 1, -1)
+    action = 0.8 * torch.sin(phase + 3 * steps + dims)
+    ys, xs = torch.meshgrid(torch.linspace(0.1, 0.9, gh), torch.linspace(0.1, 0.9, gw), indexing="ij")
+    grid = torch.stack([xs, ys], -1).reshape(1, 1, -1, 2) * s
+    tsteps = torch.linspace(1, hp, hp).view(1, hp, 1, 1) / hp
+    velocity = (torch.rand(batch, 1, 1, 2, generator=g) - 0.5) * 0.3 * s
+    tracks = grid + velocity * tsteps
+    cut = torch.rand(batch, 1, 1, generator=g) * 0.6 + 0.2
+    visibility = (grid[..., 0] / s < cut).expand(batch, hp, gh * gw).clone()
+    td = TensorDict(
+        {
+            "pixels_history": pixels,
+            "future_pixels": future,
+            "tracks": tracks.float(),
+            "visibility": visibility,
+            "action_chunk": action.float(),
+        },
+        batch_size=[batch],
+    )
+    if cfg.state_dim:
+        td["state"] = torch.randn(batch, cfg.state_dim, generator=g)
+    if action_free is not None:
+        td["is_action_free"] = action_free
+    return td
