@@ -2,7 +2,7 @@
 
 import pytest
 import torch
-from helpers import make_batch
+from jopat_rl.data.synthetic import make_synthetic_batch as make_batch
 
 from jopat_rl import VARIANTS, JOPATConfig
 from jopat_rl.modules import JOPATWorldModel

@@ -1,4 +1,9 @@
-"""Synthetic batches with the key layout of jopat_rl.keys, for model-level tests."""
+"""Synthetic, learnable training batches with the key layout of :mod:`jopat_rl.keys`.
+
+For smoke tests, the demo and overfitting checks: no simulator or dataset needed. Images
+are random, actions are smooth sinusoids, tracks move the query grid at a constant
+velocity, and visibility is a deterministic function of the sample and grid position.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +15,7 @@ from tensordict import TensorDict
 from jopat_rl import JOPATConfig
 
 
-def make_batch(cfg: JOPATConfig, batch: int = 4, seed: int = 0, action_free: torch.Tensor | None = None) -> TensorDict:
+def make_synthetic_batch(cfg: JOPATConfig, batch: int = 4, seed: int = 0, action_free: torch.Tensor | None = None) -> TensorDict:
     """A structured, learnable batch: each sample has its own image, smooth actions and tracks.
 
     Visibility is a deterministic function of the sample and the grid position, so a model

@@ -1,0 +1,1 @@
+"""Training data: windows, track caches, replay buffers and sources."""

@@ -1,0 +1,46 @@
+"""Overfitting one fixed batch with the tiny preset: the loss falls, samples hit the targets.
+
+Tolerance: 10-step DDIM samples from the trained model must be within a mean absolute error
+of 0.2 of the target actions, in the normalised [-1, 1] action range (10% of the range).
+"""
+
+import torch
+
+from jopat_rl import JOPATConfig
+from jopat_rl.data.synthetic import make_synthetic_batch
+from jopat_rl.modules import JOPATWorldModel
+from jopat_rl.objectives import JOPATLoss
+
+ACTION_TOLERANCE = 0.2
+
+
+def test_overfit_fixed_batch():
+    torch.manual_seed(0)
+    cfg = JOPATConfig.tiny()
+    model = JOPATWorldModel(cfg)
+    batch = make_synthetic_batch(cfg, 4, seed=0)
+    model.action_norm.fit(batch["action_chunk"])
+    loss_fn = JOPATLoss(model)
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
+    history, vis_acc = [], []
+    for _ in range(1500):
+        out = loss_fn(batch)
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        history.append(total.item())
+        vis_acc.append(out["visibility_accuracy"].item())
+    # Diffusion losses are noisy (random timesteps): compare window means.
+    first, last = sum(history[:10]) / 10, sum(history[-100:]) / 100
+    assert last < first / 10, f"loss fell only {first / last:.1f}x ({first:.3f} -> {last:.3f})"
+    assert sum(vis_acc[-100:]) / 100 > 0.95
+
+    model.eval()
+    sample = model.predict(batch["pixels_history"], generator=torch.Generator().manual_seed(0))
+    normalised_error = (
+        model.action_norm.normalize(sample["action"]) - model.action_norm.normalize(batch["action_chunk"])
+    ).abs()
+    assert normalised_error.mean() < ACTION_TOLERANCE, f"mean abs action error {normalised_error.mean():.3f}"
+    sampled_vis = ((sample["visibility"] > 0) == batch["visibility"]).float().mean()
+    assert sampled_vis > 0.95, f"visibility accuracy of the sampled tracks {sampled_vis:.3f}"
