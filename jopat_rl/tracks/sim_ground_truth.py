@@ -1,0 +1,238 @@
+"""Simulator ground-truth point tracks from raw MuJoCo objects (``MjModel``, ``MjData``, camera).
+
+JOPAT-specific code (no library offers it): a query pixel on the reference frame is lifted to a
+**body-fixed 3D point** with the rendered depth (metres, z-distance along the optical axis) and
+the rendered segmentation (which geom, hence which body, the pixel shows). The point then moves
+rigidly with its body; at every later frame it is projected with the pinhole camera of
+``model.cam_fovy`` and is **visible** iff
+
+1. it projects inside the frame,
+2. it lies in front of the camera and the rendered depth at its pixel agrees with its own depth
+   (``|d_render - z| <= depth_tol + depth_rel_tol * z``), and
+3. the segmentation at its pixel shows the same body.
+
+Pixels that show no geom (sky/background) are anchored to the world at the rendered far-plane
+depth; they are visible where the segmentation again shows background.
+
+Camera convention: MuJoCo cameras look down their local ``-z`` with ``+y`` up; the OpenCV frame
+used for projection is ``(x, -y, -z)`` of it. Intrinsics: ``f = (H / 2) / tan(fovy / 2)`` for both
+axes, principal point ``((W - 1) / 2, (H - 1) / 2)`` in the integer pixel-centre convention of
+:mod:`jopat_rl.tracks.base`.
+
+Example (a box in front of a fixed camera)::
+
+    >>> import mujoco, torch
+    >>> xml = '''<mujoco><worldbody>
+    ...   <camera name="cam" pos="0 0 1" xyaxes="1 0 0 0 1 0" fovy="45"/>
+    ...   <body name="box" pos="0 0 0"><joint type="slide" axis="1 0 0"/>
+    ...     <geom type="box" size=".2 .2 .05"/></body>
+    ... </worldbody></mujoco>'''
+    >>> m = mujoco.MjModel.from_xml_string(xml); d = mujoco.MjData(m); mujoco.mj_forward(m, d)
+    >>> gt = SimGroundTruthTracker(m, "cam", 64, 64)
+    >>> f0 = gt.observe(d); d.qpos[0] = 0.05; mujoco.mj_forward(m, d); f1 = gt.observe(d)
+    >>> r = gt.track([f0, f1], torch.tensor([[31.0, 31.0]]))
+    >>> bool(r.visibility.all()), bool(r.tracks[1, 0, 0] > 31.0)
+    (True, True)
+    >>> gt.close()
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import mujoco
+import numpy as np
+import torch
+
+from jopat_rl.tracks.base import PointTracker, TrackResult, check_queries, in_frame
+
+__all__ = ["PinholeCamera", "SimFrame", "Anchors", "SimGroundTruthTracker", "get_physics_state", "set_physics_state"]
+
+_BACKGROUND = -1  # segmentation shows no geom
+_OTHER = -2  # segmentation shows a non-geom object (site, flex, skin): never matched
+
+
+def get_physics_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+    """Full physics state (qpos, qvel, act, mocap, ...) as a float64 vector (``mj_getState``)."""
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state = np.empty(mujoco.mj_stateSize(model, spec), np.float64)
+    mujoco.mj_getState(model, data, state, spec)
+    return state
+
+
+def set_physics_state(model: mujoco.MjModel, data: mujoco.MjData, state: np.ndarray) -> None:
+    """Inverse of :func:`get_physics_state`, followed by ``mj_forward`` so poses are current."""
+    mujoco.mj_setState(model, data, np.asarray(state, np.float64), mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    mujoco.mj_forward(model, data)
+
+
+@dataclass
+class PinholeCamera:
+    """Pinhole model of a MuJoCo camera at one instant (OpenCV axes, pixel centres at integers)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    pos: np.ndarray  # [3] world position
+    rot: np.ndarray  # [3, 3] world-from-MuJoCo-camera rotation (columns: cam x, y, z in world)
+
+    @classmethod
+    def from_mujoco(cls, model, data, cam_id: int, width: int, height: int) -> "PinholeCamera":
+        if np.any(model.cam_sensorsize[cam_id] > 0):
+            raise NotImplementedError(f"camera {cam_id}: sensorsize/focal intrinsics are not supported, only fovy")
+        f = 0.5 * height / np.tan(np.deg2rad(model.cam_fovy[cam_id]) / 2)
+        return cls(f, f, (width - 1) / 2, (height - 1) / 2,
+                   data.cam_xpos[cam_id].copy(), data.cam_xmat[cam_id].reshape(3, 3).copy())
+
+    def world_to_cv(self, p: np.ndarray) -> np.ndarray:
+        pc = (p - self.pos) @ self.rot  # R^T (p - pos), row vectors
+        return pc * np.array([1.0, -1.0, -1.0])
+
+    def project(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World points ``[N, 3]`` -> pixel ``[N, 2]`` and optical-axis depth ``[N]``."""
+        c = self.world_to_cv(p)
+        z = c[:, 2]
+        zs = np.where(np.abs(z) < 1e-9, 1e-9, z)
+        return np.stack([self.fx * c[:, 0] / zs + self.cx, self.fy * c[:, 1] / zs + self.cy], -1), z
+
+    def backproject(self, xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """Pixel ``[N, 2]`` + depth ``[N]`` (metres along the optical axis) -> world ``[N, 3]``."""
+        x = (xy[:, 0] - self.cx) * depth / self.fx
+        y = (xy[:, 1] - self.cy) * depth / self.fy
+        pc = np.stack([x, -y, -depth], -1)
+        return pc @ self.rot.T + self.pos
+
+
+@dataclass
+class SimFrame:
+    """What the tracker needs of one simulator instant: body poses, camera, depth and body map."""
+
+    xpos: np.ndarray  # [nbody, 3]
+    xmat: np.ndarray  # [nbody, 3, 3]
+    camera: PinholeCamera
+    depth: np.ndarray  # [H, W] float32 metres
+    body: np.ndarray  # [H, W] int32 body id, -1 background, -2 other objects
+
+
+@dataclass
+class Anchors:
+    """Body-fixed 3D points: ``body`` ``[N]`` (-1 = world/background) and ``local`` ``[N, 3]``."""
+
+    body: np.ndarray
+    local: np.ndarray
+
+
+class SimGroundTruthTracker(PointTracker):
+    """Ground-truth tracker over a MuJoCo camera (see the module docstring for the definition).
+
+    Args:
+        model: the ``mujoco.MjModel``.
+        camera: camera name or id.
+        width, height: image size, as rendered for the RGB frames.
+        depth_tol, depth_rel_tol: depth-test tolerance ``depth_tol + depth_rel_tol * z`` (metres).
+
+    :meth:`track` takes a sequence of :class:`SimFrame` (from :meth:`observe`) or of physics
+    state vectors (from :func:`get_physics_state`) in place of RGB frames.
+    """
+
+    name = "sim_gt"
+
+    def __init__(self, model: mujoco.MjModel, camera: str | int, width: int, height: int,
+                 depth_tol: float = 0.01, depth_rel_tol: float = 0.02, data: mujoco.MjData | None = None):
+        self.model = model
+        self.cam_id = camera if isinstance(camera, int) else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if self.cam_id < 0 or self.cam_id >= model.ncam:
+            raise ValueError(f"camera {camera!r} not found; model cameras: "
+                             f"{[model.camera(i).name for i in range(model.ncam)]}")
+        self.width, self.height = int(width), int(height)
+        self.depth_tol, self.depth_rel_tol = depth_tol, depth_rel_tol
+        if model.vis.global_.offwidth < width or model.vis.global_.offheight < height:
+            model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
+            model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+        self._renderer = mujoco.Renderer(model, height=self.height, width=self.width)
+        self._data = data  # scratch MjData for state replay
+        self._geom_body = np.asarray(model.geom_bodyid, np.int32)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # -- observing ---------------------------------------------------------------------------
+    def observe(self, data: mujoco.MjData) -> SimFrame:
+        """Render depth + segmentation of ``data`` (poses must be current, e.g. after ``mj_forward``)."""
+        r = self._renderer
+        r.update_scene(data, camera=self.cam_id)
+        r.enable_depth_rendering()
+        depth = r.render().astype(np.float32).copy()
+        r.disable_depth_rendering()
+        r.enable_segmentation_rendering()
+        seg = r.render().copy()
+        r.disable_segmentation_rendering()
+        objid, objtype = seg[..., 0], seg[..., 1]
+        is_geom = (objtype == int(mujoco.mjtObj.mjOBJ_GEOM)) & (objid >= 0)
+        body = np.where(is_geom, self._geom_body[np.clip(objid, 0, None)], np.where(objid < 0, _BACKGROUND, _OTHER))
+        cam = PinholeCamera.from_mujoco(self.model, data, self.cam_id, self.width, self.height)
+        return SimFrame(data.xpos.copy(), data.xmat.reshape(-1, 3, 3).copy(), cam, depth, body.astype(np.int32))
+
+    def observe_state(self, state: np.ndarray) -> SimFrame:
+        """Set a physics state on the scratch ``MjData``, ``mj_forward``, and :meth:`observe`."""
+        if self._data is None:
+            self._data = mujoco.MjData(self.model)
+        set_physics_state(self.model, self._data, state)
+        return self.observe(self._data)
+
+    # -- geometry ----------------------------------------------------------------------------
+    def _lookup(self, img: np.ndarray, xy: np.ndarray):
+        ix = np.clip(np.rint(xy[:, 0]).astype(np.int64), 0, self.width - 1)
+        iy = np.clip(np.rint(xy[:, 1]).astype(np.int64), 0, self.height - 1)
+        return img[iy, ix]
+
+    def anchor(self, frame: SimFrame, queries) -> Anchors:
+        """Lift query pixels ``[N, 2]`` on ``frame`` to body-fixed points."""
+        q = check_queries(queries).astype(np.float64)
+        if not in_frame(q, self.width, self.height).all():
+            raise ValueError(f"queries: all must lie inside the {self.width}x{self.height} frame")
+        depth = self._lookup(frame.depth, q).astype(np.float64)
+        body = self._lookup(frame.body, q)
+        world = frame.camera.backproject(q, depth)
+        b = np.clip(body, 0, None)
+        R = np.where((body >= 0)[:, None, None], frame.xmat[b], np.eye(3))
+        t = np.where((body >= 0)[:, None], frame.xpos[b], 0.0)
+        local = np.einsum("nji,nj->ni", R, world - t)  # R^T (p - t)
+        return Anchors(body.astype(np.int32), local)
+
+    def world_points(self, frame: SimFrame, anchors: Anchors) -> np.ndarray:
+        b = np.clip(anchors.body, 0, None)
+        moving = (anchors.body >= 0)
+        R = np.where(moving[:, None, None], frame.xmat[b], np.eye(3))
+        t = np.where(moving[:, None], frame.xpos[b], 0.0)
+        return np.einsum("nij,nj->ni", R, anchors.local) + t
+
+    def project(self, frame: SimFrame, anchors: Anchors) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel ``[N, 2]`` and visibility ``[N]`` of anchored points at ``frame``."""
+        xy, z = frame.camera.project(self.world_points(frame, anchors))
+        inside = in_frame(xy, self.width, self.height) & (z > 0)
+        d = self._lookup(frame.depth, xy)
+        seen_body = self._lookup(frame.body, xy)
+        background = anchors.body == _BACKGROUND
+        depth_ok = np.abs(d - z) <= self.depth_tol + self.depth_rel_tol * np.abs(z)
+        vis = inside & (seen_body == anchors.body) & (depth_ok | background)
+        return xy.astype(np.float32), vis
+
+    # -- PointTracker ------------------------------------------------------------------------
+    def _frames(self, frames) -> list[SimFrame]:
+        return [f if isinstance(f, SimFrame) else self.observe_state(f) for f in frames]
+
+    def track(self, frames: Sequence[SimFrame] | Sequence[np.ndarray], queries) -> TrackResult:
+        """Track ``queries`` on ``frames[0]`` through all frames (SimFrames or physics states)."""
+        fr = self._frames(frames)
+        if len(fr) == 0:
+            raise ValueError("frames: expected at least one frame, got 0")
+        anchors = self.anchor(fr[0], queries)
+        out = [self.project(f, anchors) for f in fr]
+        tracks = torch.from_numpy(np.stack([o[0] for o in out]))
+        vis = torch.from_numpy(np.stack([o[1] for o in out]))
+        tracks[0] = torch.as_tensor(check_queries(queries))
+        return TrackResult(tracks, vis)
