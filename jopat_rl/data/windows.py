@@ -1,0 +1,233 @@
+"""JOPAT training windows: index arithmetic, per-anchor tracks and sample assembly.
+
+For an episode of ``T`` frames ``o_0..o_{T-1}`` and actions ``a_0..a_{T-1}`` (``a_t`` is taken at
+``o_t``), the sample anchored at step ``t`` holds (paper Sec. 3.1-3.2, defaults ``H=16``,
+``H_p=K=19``)::
+
+    pixels_history = o[clamp(t-1, 0)], o[t]                  # o_{t-1:t}; t=0 repeats o_0
+    future_pixels  = o[min(t+H, T-1)], o[min(t+H+1, T-1)]    # o_{t+H:t+H+1}
+    future_mask    = t+H+1 <= T-1
+    tracks[k]      = track of the grid queried on o_t, at frame min(t+1+k, T-1),  k = 0..H_p-1
+    track_mask[k]  = t+1+k <= T-1
+    action_chunk[k]= a[min(t+k, T-1)],  action_mask[k] = t+k <= T-1,           k = 0..K-1
+
+Padding repeats the last frame / track step / action and sets the mask False. Anchors are
+``t = 0..T-2`` (every step with at least one future frame, so every sample has a track target);
+``WindowSpec(complete_only=True)`` keeps only ``t = 0..T-1-span`` with
+``span = max(H+1, H_p, K-1)`` (= 19), i.e. windows with no padding at all. An episode with no
+anchor is "shorter than a window": :class:`ShortEpisodeError` names it, or it is skipped with a
+logged warning (``on_short="skip"``).
+
+torchrl does the windowing where it fits: :class:`~torchrl.envs.transforms.CatFrames`
+(``padding="same"``) builds the history indices and
+:class:`~torchrl.envs.transforms.ActionChunkTransform` the forward-looking action and
+future-frame indices with their pad masks; both run on an integer frame-index tensor, so
+frames are gathered once and never copied per window. Tracks are JOPAT-specific: each anchor
+re-queries the grid on its own reference frame ``o_t``, which no sliding-window transform does,
+so :func:`compute_window_tracks` runs the tracker once per anchor.
+
+Example:
+    >>> from jopat_rl.data.windows import WindowSpec, window_indices
+    >>> idx = window_indices(20, WindowSpec())
+    >>> idx["history_index"][0].tolist(), idx["future_index"][0].tolist(), bool(idx["future_mask"][2])
+    ([0, 0], [16, 17], True)
+    >>> idx["future_mask"][3].item(), idx["track_mask"][0].all().item(), idx["track_index"][18, -1].item()
+    (False, True, 19)
+"""
+from __future__ import annotations
+
+import logging
+import warnings
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import torch
+from tensordict import TensorDict
+
+from jopat_rl import keys as K
+
+__all__ = ["WindowSpec", "ShortEpisodeError", "anchor_steps", "window_indices",
+           "compute_window_tracks", "build_window_samples", "check_shape"]
+
+log = logging.getLogger(__name__)
+
+
+class ShortEpisodeError(ValueError):
+    """An episode has no valid anchor step under the given :class:`WindowSpec`."""
+
+
+@dataclass(frozen=True)
+class WindowSpec:
+    """Window sizes. ``future_offset`` = H, ``track_horizon`` = H_p, ``action_horizon`` = K."""
+
+    history: int = 2
+    future_offset: int = 16
+    future_frames: int = 2
+    track_horizon: int = 19
+    action_horizon: int = 19
+    complete_only: bool = False
+
+    @property
+    def span(self) -> int:
+        """Frames after ``t`` a complete window reaches: ``max(H + F - 1, H_p, K - 1)``."""
+        return max(self.future_offset + self.future_frames - 1, self.track_horizon, self.action_horizon - 1)
+
+
+def check_shape(key: str, value, expected: Sequence, dtype: torch.dtype | None = None) -> None:
+    """Raise ``ValueError`` naming ``key`` unless ``value.shape`` matches ``expected`` (None = any)."""
+    shape = tuple(value.shape)
+    ok = len(shape) == len(expected) and all(e is None or e == s for e, s in zip(expected, shape))
+    if not ok:
+        exp = "[" + ", ".join("*" if e is None else str(e) for e in expected) + "]"
+        raise ValueError(f"{key}: expected shape {exp}, got {list(shape)}")
+    if dtype is not None and value.dtype != dtype:
+        raise ValueError(f"{key}: expected dtype {dtype}, got {value.dtype}")
+
+
+def anchor_steps(num_frames: int, spec: WindowSpec = WindowSpec(), episode: str | int = "?") -> torch.Tensor:
+    """Anchor steps ``t`` of an episode of ``num_frames`` frames (see module docstring)."""
+    last = num_frames - 1 - (spec.span if spec.complete_only else 1)
+    if last < 0:
+        need = spec.span + 1 if spec.complete_only else 2
+        raise ShortEpisodeError(f"episode {episode}: {num_frames} frames, a window needs at least {need} "
+                                f"(complete_only={spec.complete_only})")
+    return torch.arange(last + 1)
+
+
+def _done_td(index: torch.Tensor) -> TensorDict:
+    T = index.shape[0]
+    done = torch.zeros(1, T, 1, dtype=torch.bool)
+    done[0, -1] = True
+    return TensorDict({"i": index.view(1, T, 1), ("next", "done"): done}, [1, T]).refine_names(None, "time")
+
+
+def window_indices(num_frames: int, spec: WindowSpec = WindowSpec(), anchors: torch.Tensor | None = None,
+                   episode: str | int = "?") -> TensorDict:
+    """Per-anchor frame/action indices and masks, as a TensorDict of batch ``[n_anchors]``.
+
+    Keys: ``step`` ``[n]``, ``history_index`` ``[n, 2]``, ``future_index`` ``[n, F]``, ``future_mask``
+    ``[n]``, ``track_index`` ``[n, H_p]``, ``track_mask``, ``action_index`` ``[n, K]``, ``action_mask``.
+    """
+    from torchrl.envs.transforms import ActionChunkTransform, CatFrames
+
+    if anchors is None:
+        anchors = anchor_steps(num_frames, spec, episode)
+    frame = torch.arange(num_frames)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        hist = CatFrames(N=spec.history, dim=-1, in_keys=["i"], out_keys=["h"], padding="same")(_done_td(frame))
+        ahead = max(spec.future_offset + spec.future_frames, spec.track_horizon + 1, spec.action_horizon)
+        fwd = ActionChunkTransform(ahead, action_key="i", chunk_key="f", pad_key="p")(_done_td(frame))
+    h = hist["h"][0][anchors]  # [n, history]
+    f, pad = fwd["f"][0, :, :, 0][anchors], fwd["p"][0][anchors]  # [n, ahead]: index t+j, pad where t+j > T-1
+    H, F, Hp, Ka = spec.future_offset, spec.future_frames, spec.track_horizon, spec.action_horizon
+    return TensorDict({
+        "step": anchors.clone(),
+        "history_index": h,
+        "future_index": f[:, H:H + F], "future_mask": ~pad[:, H:H + F].any(-1),
+        "track_index": f[:, 1:1 + Hp], "track_mask": ~pad[:, 1:1 + Hp],
+        "action_index": f[:, :Ka], "action_mask": ~pad[:, :Ka],
+    }, [len(anchors)])
+
+
+def compute_window_tracks(frames, tracker: Callable, queries: torch.Tensor, spec: WindowSpec = WindowSpec(),
+                          anchors: torch.Tensor | None = None, episode: str | int = "?",
+                          progress: Callable[[int], None] | None = None) -> TensorDict:
+    """Run ``tracker(frames[t : t+H_p+1], queries)`` for every anchor ``t``.
+
+    ``frames`` is anything sliceable along time that the tracker accepts (uint8 ``[T, 3, H, W]``
+    for image trackers, a list of ``SimFrame`` for the simulator tracker). Returns a TensorDict
+    ``[n]`` with ``tracks`` ``[n, H_p, N, 2]``, ``visibility`` ``[n, H_p, N]``, ``track_mask`` ``[n, H_p]``
+    and ``step`` ``[n]``; steps past the episode end repeat the last tracked step.
+    """
+    T = len(frames)
+    if anchors is None:
+        anchors = anchor_steps(T, spec, episode)
+    Hp = spec.track_horizon
+    n, N = len(anchors), queries.shape[0]
+    tracks = torch.empty(n, Hp, N, 2)
+    vis = torch.empty(n, Hp, N, dtype=torch.bool)
+    mask = torch.empty(n, Hp, dtype=torch.bool)
+    for i, t in enumerate(anchors.tolist()):
+        end = min(t + Hp + 1, T)
+        res = tracker(frames[t:end], queries)
+        valid = end - t - 1
+        if valid < 1:
+            raise ShortEpisodeError(f"episode {episode}: anchor {t} has no future frame (T={T})")
+        tracks[i, :valid], vis[i, :valid] = res.tracks[1:], res.visibility[1:]
+        tracks[i, valid:], vis[i, valid:] = res.tracks[-1], res.visibility[-1]
+        mask[i] = torch.arange(Hp) < valid
+        if progress is not None:
+            progress(1)
+    return TensorDict({K.TRACKS: tracks, K.VISIBILITY: vis, K.TRACK_MASK: mask, "step": anchors.clone()}, [n])
+
+
+def build_window_samples(episode: TensorDict, window_tracks: TensorDict | None, spec: WindowSpec = WindowSpec(),
+                         *, action_dim: int | None = None, frames: str = "pixels", frame_offset: int = 0,
+                         episode_id: int | str = "?", on_short: str = "raise",
+                         pixels_key: str = K.PIXELS, action_key: str = K.ACTION) -> TensorDict | None:
+    """Assemble the training samples of one episode (keys of :mod:`jopat_rl.keys`).
+
+    Args:
+        episode: TensorDict ``[T]`` with ``pixels`` uint8 ``[T, 3, H, W]`` and, for demonstrations,
+            ``action`` ``[T, A]``. Without ``action`` the samples are action-free: ``action_chunk``
+            is zeros ``[K, action_dim]``, ``action_mask`` all False and ``is_action_free`` True.
+        window_tracks: output of :func:`compute_window_tracks` (e.g. read from the track cache);
+            its ``step`` must equal the anchors. ``None`` omits the track keys.
+        frames: ``"pixels"`` stores ``pixels_history``/``future_pixels``; ``"index"`` stores
+            ``pixels_history_index``/``future_pixels_index`` (+ ``frame_offset``) for a frame store
+            (see :mod:`jopat_rl.data.buffers`).
+        on_short: ``"raise"`` (:class:`ShortEpisodeError`) or ``"skip"`` (log, return ``None``).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> ep = TensorDict({"pixels": torch.zeros(30, 3, 8, 8, dtype=torch.uint8),
+        ...                  "action": torch.randn(30, 4)}, [30])
+        >>> s = build_window_samples(ep, None)
+        >>> s.batch_size, s["pixels_history"].shape, s["action_chunk"].shape
+        (torch.Size([29]), torch.Size([29, 2, 3, 8, 8]), torch.Size([29, 19, 4]))
+    """
+    if pixels_key not in episode.keys():
+        raise KeyError(f"episode {episode_id}: missing key {pixels_key!r}; has {sorted(map(str, episode.keys()))}")
+    px = episode.get(pixels_key)
+    check_shape(f"episode {episode_id} {pixels_key}", px, (None, 3, None, None), torch.uint8)
+    T = px.shape[0]
+    try:
+        idx = window_indices(T, spec, episode=episode_id)
+    except ShortEpisodeError as e:
+        if on_short == "skip":
+            log.warning("skipping %s", e)
+            return None
+        raise
+    n = idx.batch_size[0]
+    has_action = action_key in episode.keys()
+    out = {K.FUTURE_MASK: idx["future_mask"], K.ACTION_MASK: idx["action_mask"] & has_action,
+           K.IS_ACTION_FREE: torch.full((n,), not has_action), "step": idx["step"],
+           "episode": torch.full((n,), int(episode_id) if str(episode_id).isdigit() else -1)}
+    if frames == "pixels":
+        out[K.PIXELS_HISTORY] = px[idx["history_index"]]
+        out[K.FUTURE_PIXELS] = px[idx["future_index"]]
+    elif frames == "index":
+        out[K.PIXELS_HISTORY + "_index"] = idx["history_index"] + frame_offset
+        out[K.FUTURE_PIXELS + "_index"] = idx["future_index"] + frame_offset
+    else:
+        raise ValueError(f"frames: expected 'pixels' or 'index', got {frames!r}")
+    if has_action:
+        act = episode.get(action_key)
+        check_shape(f"episode {episode_id} {action_key}", act, (T, action_dim))
+        out[K.ACTION_CHUNK] = act[idx["action_index"]].float()
+    else:
+        if action_dim is None:
+            raise ValueError(f"episode {episode_id}: action-free episode needs action_dim for the zero action_chunk")
+        out[K.ACTION_CHUNK] = torch.zeros(n, spec.action_horizon, action_dim)
+    if window_tracks is not None:
+        if window_tracks.batch_size[0] != n or not torch.equal(window_tracks["step"], idx["step"]):
+            raise ValueError(f"episode {episode_id}: window_tracks step: expected anchors {idx['step'].tolist()[:5]}... "
+                             f"(n={n}), got n={window_tracks.batch_size[0]}")
+        check_shape(f"episode {episode_id} {K.TRACKS}", window_tracks[K.TRACKS], (n, spec.track_horizon, None, 2))
+        for k in (K.TRACKS, K.VISIBILITY, K.TRACK_MASK):
+            out[k] = window_tracks[k]
+        if not torch.equal(window_tracks[K.TRACK_MASK], idx["track_mask"]):
+            raise ValueError(f"episode {episode_id}: cached track_mask disagrees with the window arithmetic")
+    return TensorDict(out, [n])
