@@ -1,0 +1,168 @@
+"""Sources -> tracks -> track cache -> windows -> replay buffer -> training batch (three round trips)."""
+import os
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import av
+import numpy as np
+import pytest
+import torch
+
+from jopat_rl import keys as K
+from jopat_rl.data.buffers import FrameStore, mixed_buffer, samples_from_source, window_buffer
+from jopat_rl.data.sources import LeRobotSource, MetaWorldRolloutSource, VideoFolderSource, decode_video
+from jopat_rl.tracks.cache import TrackCache, extract_tracks
+
+
+GRID = 10  # N = 100 points, 64x64 frames: the shapes of JOPATConfig.tiny()
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _loss_step(batch):
+    """One JOPATLoss optimisation step on the batch, once the loss is merged into this checkout."""
+    if not (REPO / "jopat_rl" / "objectives" / "jopat_loss.py").exists():
+        return  # JOPATLoss not merged into this checkout yet: the batch is checked against the key contract only
+    from jopat_rl import JOPATConfig
+    from jopat_rl.modules import JOPATWorldModel
+    from jopat_rl.objectives import JOPATLoss
+
+    loss = JOPATLoss(JOPATWorldModel(JOPATConfig.tiny()))
+    opt = torch.optim.Adam(loss.parameters(), 1e-4)
+    out = loss(batch)
+    total = sum(v for k, v in out.items() if k.startswith("loss_"))
+    assert torch.isfinite(total)
+    total.backward()
+    opt.step()
+
+
+def check_batch(b, B, H=None, W=None, A=4, N=GRID * GRID, Hp=19, Kc=19):
+    """The key contract of jopat_rl.keys for a training batch."""
+    ph = b[K.PIXELS_HISTORY]
+    assert ph.dtype == torch.uint8 and ph.shape[:3] == (B, 2, 3)
+    if H is not None:
+        assert ph.shape[-2:] == (H, W)
+    assert b[K.FUTURE_PIXELS].shape == ph.shape and b[K.FUTURE_PIXELS].dtype == torch.uint8
+    assert b[K.TRACKS].shape == (B, Hp, N, 2) and b[K.TRACKS].dtype == torch.float32
+    assert b[K.VISIBILITY].shape == (B, Hp, N) and b[K.VISIBILITY].dtype == torch.bool
+    assert b[K.ACTION_CHUNK].shape == (B, Kc, A) and b[K.ACTION_MASK].shape == (B, Kc)
+    assert b[K.TRACK_MASK].shape == (B, Hp) and b[K.FUTURE_MASK].shape == (B,)
+    assert b[K.IS_ACTION_FREE].shape == (B,) and b[K.IS_ACTION_FREE].dtype == torch.bool
+    assert b[K.TRACK_MASK][:, 0].all(), "every anchor has at least one track target"
+
+
+def _write_video(path, T, fps, size=(40, 32)):
+    w, h = size
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("libx264", rate=fps)
+        s.width, s.height, s.pix_fmt = w, h, "yuv420p"
+        s.options = {"crf": "0"} if False else {}
+        for t in range(T):
+            img = np.zeros((h, w, 3), np.uint8)
+            img[...] = (4 * t) % 256  # frame id in brightness
+            img[4:12, 4 + t % 20:12 + t % 20] = 255
+            for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                c.mux(p)
+        for p in s.encode():
+            c.mux(p)
+
+
+def test_video_decode_resample_resize(tmp_path):
+    _write_video(tmp_path / "a.mp4", T=45, fps=30)
+    frames, fps = decode_video(tmp_path / "a.mp4")
+    assert frames.shape == (45, 3, 32, 40) and fps == 30
+    frames, fps = decode_video(tmp_path / "a.mp4", fps=10, size=(20, 16))
+    assert frames.shape == (15, 3, 16, 20) and fps == 10
+    ids = frames[:, 0, 15, 19].float() / 4  # brightness = 4 * source frame
+    np.testing.assert_allclose(ids.numpy(), np.arange(0, 45, 3), atol=1.0)
+
+
+def test_mp4_folder_round_trip(tmp_path):
+    vids = tmp_path / "videos"
+    vids.mkdir()
+    for i in range(2):
+        _write_video(vids / f"clip{i}.mp4", T=60, fps=30, size=(64, 48))
+    src = VideoFolderSource(vids, size=(64, 64), fps=15)
+    assert src.load(0).data[K.PIXELS].shape == (30, 3, 64, 64)
+    cache = TrackCache(tmp_path / "cache")
+    extract_tracks(src, cache.root, grid_size=GRID, progress=False)
+    store = FrameStore(200, tmp_path / "frames")
+    s = samples_from_source(src, cache, store, action_dim=4)
+    rb = window_buffer(s, store, tmp_path / "rb", batch_size=8)
+    b = rb.sample()
+    check_batch(b, 8, 64, 64)
+    assert b[K.IS_ACTION_FREE].all() and not b[K.ACTION_MASK].any()
+    _loss_step(b)
+
+
+def _make_lerobot(root, n_eps=2, T=24, size=64):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    feats = {"observation.images.front": {"dtype": "video", "shape": (size, size, 3),
+                                          "names": ["height", "width", "channels"]},
+             "action": {"dtype": "float32", "shape": (4,), "names": None}}
+    ds = LeRobotDataset.create("local/jopat_test", fps=10, features=feats, root=root, use_videos=True, vcodec="h264")
+    rng = np.random.default_rng(0)
+    import cv2
+
+    base = cv2.GaussianBlur(rng.uniform(0, 255, (2 * size, 2 * size, 3)).astype(np.float32), (0, 0), 3)
+    base = cv2.normalize(base, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)  # smooth: codec-friendly
+    actions = []
+    for e in range(n_eps):
+        for t in range(T):
+            img = np.ascontiguousarray(base[t:t + size, e * 4:e * 4 + size])
+            a = np.array([e, t, -t, 0.5], np.float32)
+            ds.add_frame({"observation.images.front": img, "action": a, "task": "push"})
+            actions.append(a)
+        ds.save_episode()
+    ds.finalize()
+    return base, np.stack(actions).reshape(n_eps, T, 4)
+
+
+def test_lerobot_round_trip(tmp_path):
+    root = tmp_path / "lerobot"
+    base, actions = _make_lerobot(root)
+    src = LeRobotSource("local/jopat_test", root)
+    assert src.episode_ids() == [0, 1]
+    ep = src.load(1)
+    assert ep.data[K.PIXELS].shape == (24, 3, 64, 64) and ep.fps == 10
+    torch.testing.assert_close(ep.data[K.ACTION], torch.from_numpy(actions[1]))
+    # decoded frames are the written ones (lossy codec: mean abs error well under 10 levels)
+    want = torch.from_numpy(np.stack([base[t:t + 64, 4:68] for t in range(24)])).permute(0, 3, 1, 2).float()
+    got = ep.data[K.PIXELS].float()
+    err = (got - want).abs().mean((1, 2, 3))
+    assert err.max() < 10, err  # measured ~6 (h264 + yuv420 chroma subsampling)
+    # frame alignment: each decoded frame is closer to its own source frame than to its neighbours
+    assert (err[1:-1] < (got[1:-1] - want[2:]).abs().mean((1, 2, 3))).all()
+    assert (err[1:-1] < (got[1:-1] - want[:-2]).abs().mean((1, 2, 3))).all()
+    with pytest.raises(KeyError, match="camera_key 'nope'"):
+        LeRobotSource("local/jopat_test", root, camera_key="nope")
+    cache = TrackCache(tmp_path / "cache")
+    extract_tracks(src, cache.root, grid_size=GRID, progress=False)
+    store = FrameStore(100, tmp_path / "frames")
+    demo = window_buffer(samples_from_source(src, cache, store, action_dim=4), store, tmp_path / "d", batch_size=8)
+    b = demo.sample()
+    check_batch(b, 8, 64, 64)
+    e, t = b["episode"], b["step"]
+    torch.testing.assert_close(b[K.ACTION_CHUNK][:, 0], torch.from_numpy(actions)[e, t])
+    _loss_step(b)
+
+
+def test_metaworld_rollout_round_trip_with_gt_tracks(tmp_path):
+    pytest.importorskip("metaworld")
+    src = MetaWorldRolloutSource("reach-v3", num_episodes=2, steps=22, camera="corner", size=(64, 64))
+    cache = TrackCache(tmp_path / "cache")
+    stats = extract_tracks(src, cache.root, grid_size=GRID, progress=False)
+    assert stats["computed"] == 2
+    w = cache.read(0)["windows"]
+    assert w[K.TRACKS].shape == (21, 19, GRID * GRID, 2)
+    assert w[K.VISIBILITY].float().mean() > 0.5
+    store = FrameStore(100, tmp_path / "frames")
+    demo = window_buffer(samples_from_source(src, cache, store, action_dim=4), store, tmp_path / "d", batch_size=8)
+    video = window_buffer(samples_from_source(src, cache, store, action_dim=4, action_free=True), store,
+                          tmp_path / "v", batch_size=8)
+    b = mixed_buffer(demo, video, 0.5, batch_size=8).sample()
+    check_batch(b, 8, 64, 64)
+    free = b[K.IS_ACTION_FREE]
+    assert not b[K.ACTION_MASK][free].any() and b[K.ACTION_MASK][~free][:, 0].all()
+    _loss_step(b)
