@@ -1,6 +1,5 @@
 """Sources -> tracks -> track cache -> windows -> replay buffer -> training batch (three round trips)."""
 import os
-from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -16,13 +15,10 @@ from jopat_rl.tracks.cache import TrackCache, extract_tracks
 
 
 GRID = 10  # N = 100 points, 64x64 frames: the shapes of JOPATConfig.tiny()
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _loss_step(batch):
-    """One JOPATLoss optimisation step on the batch, once the loss is merged into this checkout."""
-    if not (REPO / "jopat_rl" / "objectives" / "jopat_loss.py").exists():
-        return  # JOPATLoss not merged into this checkout yet: the batch is checked against the key contract only
+    """One JOPATLoss optimisation step on the batch: finite loss, and the weights move."""
     from jopat_rl import JOPATConfig
     from jopat_rl.modules import JOPATWorldModel
     from jopat_rl.objectives import JOPATLoss
@@ -33,7 +29,9 @@ def _loss_step(batch):
     total = sum(v for k, v in out.items() if k.startswith("loss_"))
     assert torch.isfinite(total)
     total.backward()
+    before = [p.detach().clone() for p in loss.parameters()]
     opt.step()
+    assert any(not torch.equal(a, p) for a, p in zip(before, loss.parameters()))
 
 
 def check_batch(b, B, H=None, W=None, A=4, N=GRID * GRID, Hp=19, Kc=19):
