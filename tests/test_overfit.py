@@ -1,8 +1,11 @@
 """Overfitting one fixed batch with the tiny preset: the loss falls, samples hit the targets.
 
 Tolerance: 10-step DDIM samples from the trained model must be within a mean absolute error
-of 0.2 of the target actions, in the normalised [-1, 1] action range (10% of the range).
+of 0.15 of the target actions, in the normalised [-1, 1] action range (7.5% of the range).
+A typical run reaches about 0.05.
 """
+
+import math
 
 import torch
 
@@ -11,7 +14,8 @@ from jopat_rl.data.synthetic import make_synthetic_batch
 from jopat_rl.modules import JOPATWorldModel
 from jopat_rl.objectives import JOPATLoss
 
-ACTION_TOLERANCE = 0.2
+ACTION_TOLERANCE = 0.15
+STEPS = 1000
 
 
 def test_overfit_fixed_batch():
@@ -21,14 +25,20 @@ def test_overfit_fixed_batch():
     batch = make_synthetic_batch(cfg, 4, seed=0)
     model.action_norm.fit(batch["action_chunk"])
     loss_fn = JOPATLoss(model)
-    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    # 50 warm-up steps, then cosine decay: the decay is what makes the samples precise.
+    schedule = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / 50) * 0.5 * (1 + math.cos(math.pi * s / STEPS))
+    )
     history, vis_acc = [], []
-    for _ in range(1500):
+    for _ in range(STEPS):
         out = loss_fn(batch)
         total = sum(v for k, v in out.items() if k.startswith("loss_"))
         opt.zero_grad()
         total.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
+        schedule.step()
         history.append(total.item())
         vis_acc.append(out["visibility_accuracy"].item())
     # Diffusion losses are noisy (random timesteps): compare window means.

@@ -1,1 +1,19 @@
-"""Training data: windows, track caches, replay buffers and sources."""
+"""Training data: windows, replay buffers, sources and synthetic batches."""
+
+from jopat_rl.data.buffers import FrameStore, mixed_buffer, window_buffer
+from jopat_rl.data.sources import LeRobotSource, MetaWorldRolloutSource, VideoFolderSource
+from jopat_rl.data.synthetic import make_synthetic_batch
+from jopat_rl.data.windows import WindowSpec, build_window_samples, window_indices
+
+__all__ = [
+    "FrameStore",
+    "mixed_buffer",
+    "window_buffer",
+    "LeRobotSource",
+    "MetaWorldRolloutSource",
+    "VideoFolderSource",
+    "make_synthetic_batch",
+    "WindowSpec",
+    "build_window_samples",
+    "window_indices",
+]

@@ -55,14 +55,20 @@ def load_resnet18(weights_path: str | os.PathLike | None = None) -> nn.Module:
     return net
 
 
-def small_cnn(width: int = 32, out_dim: int = 512) -> nn.Module:
-    """4 stride-2 conv layers with GroupNorm, global average pool: the tiny preset's trunk."""
+def small_cnn(image_size: int, width: int = 32, out_dim: int = 512) -> nn.Module:
+    """4 stride-2 conv layers with GroupNorm, then a linear map of the whole final feature map.
+
+    The tiny preset's trunk. It flattens the ``image_size / 16`` square map instead of
+    average-pooling it, so ``c_t`` keeps *where* things are; pooling made samples that differ
+    only in object position nearly indistinguishable.
+    """
     layers, c_in = [], 3
     for i in range(4):
         c_out = width * 2**i
         layers += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), nn.GroupNorm(8, c_out), nn.SiLU()]
         c_in = c_out
-    layers += [nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(c_in, out_dim)]
+    side = -(-image_size // 16)
+    layers += [nn.Flatten(), nn.Linear(c_in * side * side, out_dim)]
     return nn.Sequential(*layers)
 
 
@@ -74,7 +80,7 @@ class ObservationEncoder(nn.Module):
     def __init__(self, cfg: JOPATConfig):
         super().__init__()
         self.cfg = cfg
-        self.backbone = load_resnet18(cfg.encoder_weights) if cfg.encoder_backbone == "resnet18" else small_cnn()
+        self.backbone = load_resnet18(cfg.encoder_weights) if cfg.encoder_backbone == "resnet18" else small_cnn(cfg.image_size)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         in_dim = cfg.obs_history * self.feature_dim
