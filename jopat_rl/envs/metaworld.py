@@ -1,0 +1,279 @@
+"""Meta-World (v3) tasks as TorchRL envs: RGB frames, the 39-d state and a success flag.
+
+The env follows the jopat-rl key contract (:mod:`jopat_rl.keys`):
+
+* ``"pixels"``  uint8 ``[3, H, W]`` from the chosen camera (``corner*`` views are rotated
+  by 180 degrees so they come out upright);
+* ``"state"``   float32 ``[39]``, Meta-World's raw observation (hand, gripper, objects,
+  previous frame, goal), which the scripted experts read;
+* ``("next", "success")`` bool ``[1]``.
+
+An episode is ``terminated`` on success (unless ``terminate_on_success=False``) and
+``truncated`` after ``max_steps`` (500 by default, Meta-World's horizon).
+
+Layouts are reproducible: the env builds ``metaworld.MT1(task, seed=seed)`` once and,
+at every reset, picks one of its 50 ``train_tasks`` with an RNG seeded by
+``seed`` (re-seed it with :meth:`~torchrl.envs.EnvBase.set_seed`), or always the same
+one when ``layout=i`` is given; the choice goes through ``env.set_task``.
+
+Example:
+    >>> import os; os.environ.setdefault("MUJOCO_GL", "egl")
+    'egl'
+    >>> from torchrl.envs.utils import check_env_specs
+    >>> from jopat_rl.envs import make_metaworld_env
+    >>> env = make_metaworld_env("reach-v3", seed=0, image_size=64)
+    >>> check_env_specs(env)
+    >>> td = env.rollout(3)
+    >>> td["pixels"].shape, td["next", "success"].dtype
+    (torch.Size([3, 3, 64, 64]), torch.bool)
+    >>> env.close()
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from jopat_rl.envs.rendering import (
+    camera_extrinsics,
+    camera_intrinsics,
+    close_renderer,
+    make_renderer,
+)
+from jopat_rl.keys import PIXELS, STATE, SUCCESS
+
+__all__ = ["MetaWorldEnv", "make_metaworld_env", "METAWORLD_CAMERAS", "SIM_STATE"]
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+METAWORLD_CAMERAS = ("topview", "corner", "corner2", "corner3", "corner4", "behindGripper", "gripperPOV")
+SIM_STATE = "sim"  # nested key holding the ground-truth simulator state when ``sim_state=True``
+_STATE_DIM = 39
+
+
+def _hw(image_size: int | Sequence[int]) -> tuple[int, int]:
+    if isinstance(image_size, int):
+        return image_size, image_size
+    h, w = image_size
+    return int(h), int(w)
+
+
+class MetaWorldEnv(EnvBase):
+    """One Meta-World v3 task as a TorchRL env (see the module docstring for the keys).
+
+    Args:
+        task: Meta-World task name, e.g. ``"reach-v3"``.
+        seed: Seeds ``metaworld.MT1`` (the 50 layouts) and the layout-picking RNG.
+        camera: one of :data:`METAWORLD_CAMERAS`.
+        image_size: ``int`` or ``(H, W)``; 224 by default.
+        max_steps: episode horizon, 500 (Meta-World's ``max_path_length``) by default.
+        pixels: render ``"pixels"``; ``False`` gives a much faster state-only env.
+        layout: fix the layout to ``MT1.train_tasks[layout]`` instead of sampling it.
+        terminate_on_success: end the episode (``terminated``) at the first success.
+        fast_render: no MSAA, shadows or reflections (default). ``False`` restores
+            MuJoCo's quality defaults, at 5-15x the rendering cost on CPU.
+        rotate_180: rotate frames by 180 degrees; ``None`` (default) does it for the
+            ``corner*`` cameras, which Meta-World renders upside-down.
+        sim_state: also output the ground-truth simulator state under ``"sim"``:
+            ``body_xpos [nbody, 3]``, ``body_xquat [nbody, 4]`` (w, x, y, z), ``qpos``,
+            ``qvel``, and the camera's ``cam_intrinsics [3, 3]`` (pixels) and
+            ``cam_extrinsics [4, 4]`` (world-to-camera, OpenCV axes, consistent with the
+            rotated image), enough to project points into ``"pixels"``.
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        task: str = "reach-v3",
+        seed: int = 0,
+        camera: str = "corner",
+        image_size: int | Sequence[int] = 224,
+        max_steps: int | None = None,
+        pixels: bool = True,
+        layout: int | None = None,
+        terminate_on_success: bool = True,
+        fast_render: bool = True,
+        rotate_180: bool | None = None,
+        sim_state: bool = False,
+        device: str | torch.device = "cpu",
+    ):
+        import metaworld  # local import: the extra is optional
+
+        super().__init__(device=device, batch_size=torch.Size([]))
+        if camera not in METAWORLD_CAMERAS:
+            raise ValueError(f"camera must be one of {METAWORLD_CAMERAS}, got {camera!r}")
+        self.task = task
+        self.camera = camera
+        self.height, self.width = _hw(image_size)
+        self.use_pixels = pixels
+        self.terminate_on_success = terminate_on_success
+        self.rotate_180 = camera.startswith("corner") if rotate_180 is None else bool(rotate_180)
+        self.use_sim_state = sim_state
+        self.fast_render = fast_render
+        try:
+            self._benchmark = metaworld.MT1(task, seed=seed)
+        except (KeyError, ValueError) as err:
+            raise ValueError(f"unknown Meta-World task {task!r}: {err}") from err
+        self._tasks = list(self._benchmark.train_tasks)
+        if layout is not None and not 0 <= layout < len(self._tasks):
+            raise ValueError(f"layout must be in [0, {len(self._tasks)}), got {layout}")
+        self.layout = layout
+        self._env = self._benchmark.train_classes[task]()
+        self._env.set_task(self._tasks[0 if layout is None else layout])
+        self.max_steps = int(max_steps if max_steps is not None else self._env.max_path_length)
+        self._env.max_path_length = self.max_steps
+        self._renderer = None
+        self._rng = np.random.default_rng(seed)
+        self.current_layout: int | None = None
+        self._make_specs()
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self) -> None:
+        obs = {
+            STATE: Unbounded(shape=(_STATE_DIM,), dtype=torch.float32, device=self.device),
+            SUCCESS: Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
+        }
+        if self.use_pixels:
+            obs[PIXELS] = Bounded(0, 255, shape=(3, self.height, self.width), dtype=torch.uint8,
+                                  device=self.device)
+        if self.use_sim_state:
+            m = self._env.model
+            f32 = dict(dtype=torch.float32, device=self.device)
+            obs[SIM_STATE] = Composite(
+                body_xpos=Unbounded(shape=(m.nbody, 3), **f32),
+                body_xquat=Unbounded(shape=(m.nbody, 4), **f32),
+                qpos=Unbounded(shape=(m.nq,), **f32),
+                qvel=Unbounded(shape=(m.nv,), **f32),
+                cam_intrinsics=Unbounded(shape=(3, 3), **f32),
+                cam_extrinsics=Unbounded(shape=(4, 4), **f32),
+                device=self.device,
+            )
+        self.observation_spec = Composite(obs, device=self.device)
+        self.action_spec = Bounded(-1.0, 1.0, shape=(4,), dtype=torch.float32, device=self.device)
+        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
+        flag = Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)
+        self.done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(),
+                                   device=self.device)
+
+    # -------------------------------------------------------------- rendering
+    @property
+    def mj_model(self):
+        """The underlying ``mujoco.MjModel``."""
+        return self._env.model
+
+    @property
+    def mj_data(self):
+        """The underlying ``mujoco.MjData``."""
+        return self._env.data
+
+    def render_rgb(self) -> np.ndarray:
+        """The current frame as ``uint8 [H, W, 3]`` (upright)."""
+        if self._renderer is None:
+            self._renderer = make_renderer(self._env.model, self.height, self.width, fast=self.fast_render)
+        self._renderer.update_scene(self._env.data, camera=self.camera)
+        img = self._renderer.render()
+        if self.rotate_180:
+            img = img[::-1, ::-1]
+        return np.ascontiguousarray(img)
+
+    def _sim_state(self) -> TensorDict:
+        m, d = self._env.model, self._env.data
+        f = dict(dtype=torch.float32, device=self.device)
+        return TensorDict(
+            body_xpos=torch.as_tensor(d.xpos.copy(), **f),
+            body_xquat=torch.as_tensor(d.xquat.copy(), **f),
+            qpos=torch.as_tensor(d.qpos.copy(), **f),
+            qvel=torch.as_tensor(d.qvel.copy(), **f),
+            cam_intrinsics=torch.as_tensor(camera_intrinsics(m, self.camera, self.height, self.width), **f),
+            cam_extrinsics=torch.as_tensor(camera_extrinsics(m, d, self.camera, self.rotate_180), **f),
+            batch_size=[], device=self.device,
+        )
+
+    def _observation(self, state: np.ndarray, success: bool) -> dict:
+        out = {
+            STATE: torch.as_tensor(np.asarray(state, dtype=np.float32), device=self.device),
+            SUCCESS: torch.tensor([success], dtype=torch.bool, device=self.device),
+        }
+        if self.use_pixels:
+            out[PIXELS] = torch.from_numpy(self.render_rgb()).permute(2, 0, 1).contiguous().to(self.device)
+        if self.use_sim_state:
+            out[SIM_STATE] = self._sim_state()
+        return out
+
+    # ------------------------------------------------------------ EnvBase API
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        idx = self.layout if self.layout is not None else int(self._rng.integers(len(self._tasks)))
+        self.current_layout = idx
+        self._env.set_task(self._tasks[idx])
+        state, _ = self._env.reset()
+        out = self._observation(state, False)
+        flag = torch.zeros(1, dtype=torch.bool, device=self.device)
+        out.update(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone())
+        return TensorDict(out, batch_size=[], device=self.device)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action")
+        if action.shape[-1] != 4:
+            raise ValueError(f"key 'action': expected shape [..., 4], got {tuple(action.shape)}")
+        action = np.clip(action.detach().cpu().numpy().astype(np.float32), -1.0, 1.0)
+        state, reward, _, _, info = self._env.step(action)
+        success = bool(info.get("success", 0.0) >= 1.0)
+        terminated = success and self.terminate_on_success
+        truncated = (not terminated) and self._env.curr_path_length >= self.max_steps
+        out = self._observation(state, success)
+        out.update(
+            reward=torch.tensor([reward], dtype=torch.float32, device=self.device),
+            done=torch.tensor([terminated or truncated], device=self.device),
+            terminated=torch.tensor([terminated], device=self.device),
+            truncated=torch.tensor([truncated], device=self.device),
+        )
+        return TensorDict(out, batch_size=[], device=self.device)
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._rng = np.random.default_rng(seed)
+        if seed is not None:
+            self._env.seed(int(seed))
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        close_renderer(self._renderer)
+        self._renderer = None
+        try:
+            self._env.close()
+        finally:
+            super().close(raise_if_closed=raise_if_closed)
+
+
+def make_metaworld_env(
+    task: str = "reach-v3",
+    seed: int = 0,
+    camera: str = "corner",
+    image_size: int | Sequence[int] = 224,
+    *,
+    frame_history: int = 0,
+    **kwargs,
+) -> EnvBase:
+    """Build a :class:`MetaWorldEnv`; optionally add the two-frame ``"pixels_history"``.
+
+    ``frame_history=N`` (N >= 2) appends torchrl ``CatFrames(N, dim=-4)`` writing
+    ``"pixels_history"`` ``uint8 [N, 3, H, W]`` (see :func:`jopat_rl.envs.transforms.frame_history`).
+    Other keyword arguments go to :class:`MetaWorldEnv`.
+
+    Example:
+        >>> env = make_metaworld_env("push-v3", seed=1, image_size=64, frame_history=2)
+        >>> env.reset()["pixels_history"].shape
+        torch.Size([2, 3, 64, 64])
+        >>> env.close()
+    """
+    env: EnvBase = MetaWorldEnv(task=task, seed=seed, camera=camera, image_size=image_size, **kwargs)
+    if frame_history:
+        from jopat_rl.envs.transforms import with_frame_history
+
+        env = with_frame_history(env, frame_history)
+    return env

@@ -1,0 +1,126 @@
+"""Shared MuJoCo offscreen-rendering helpers for the simulated envs.
+
+The software (llvmlite / Mesa) renderer used on CPU-only machines is dominated by
+shadows, reflections and multi-sample anti-aliasing. :func:`make_renderer` turns all
+three off by default (``fast=True``), which is a 5-15x speed-up; pass ``fast=False``
+to keep MuJoCo's defaults (nicer pictures, e.g. for figures).
+
+Headless machines need ``MUJOCO_GL=egl`` (or ``osmesa``) in the environment *before*
+``mujoco`` is imported.
+
+Example:
+    >>> import os; os.environ.setdefault("MUJOCO_GL", "egl")  # doctest: +SKIP
+    >>> import mujoco
+    >>> from jopat_rl.envs.rendering import make_renderer
+    >>> model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><camera name='c' pos='0 0 1'/>"
+    ...     "<geom type='sphere' size='.1'/></worldbody></mujoco>")
+    >>> data = mujoco.MjData(model)
+    >>> renderer = make_renderer(model, 64, 64)  # fast settings
+    >>> renderer.update_scene(data, camera="c"); renderer.render().shape
+    (64, 64, 3)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+__all__ = [
+    "RenderSettings",
+    "apply_fast_settings",
+    "make_renderer",
+    "camera_intrinsics",
+    "camera_extrinsics",
+    "close_renderer",
+]
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """Quality switches for offscreen rendering.
+
+    ``RenderSettings()`` is the fast default (no MSAA, shadows or reflections);
+    ``RenderSettings.quality()`` keeps MuJoCo's own defaults.
+    """
+
+    offsamples: int = 0
+    shadows: bool = False
+    reflections: bool = False
+
+    @classmethod
+    def quality(cls) -> "RenderSettings":
+        return cls(offsamples=4, shadows=True, reflections=True)
+
+
+def apply_fast_settings(model: mujoco.MjModel, scene: mujoco.MjvScene | None = None,
+                        settings: RenderSettings = RenderSettings()) -> None:  # noqa: B008
+    """Apply ``settings`` to ``model`` (MSAA) and, if given, to ``scene`` (shadow/reflection flags)."""
+    model.vis.quality.offsamples = int(settings.offsamples)
+    if scene is not None:
+        scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(settings.shadows)
+        scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(settings.reflections)
+
+
+def make_renderer(model: mujoco.MjModel, height: int, width: int, fast: bool | RenderSettings = True
+                  ) -> mujoco.Renderer:
+    """Create a ``mujoco.Renderer`` of ``height x width``, with fast settings unless ``fast=False``.
+
+    The model's offscreen buffer is enlarged if needed, so any size works.
+    """
+    settings = fast if isinstance(fast, RenderSettings) else (RenderSettings() if fast else None)
+    model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), int(width))
+    model.vis.global_.offheight = max(int(model.vis.global_.offheight), int(height))
+    if settings is not None:
+        model.vis.quality.offsamples = int(settings.offsamples)  # read when the GL context is made
+    renderer = mujoco.Renderer(model, height=int(height), width=int(width))
+    if settings is not None:
+        apply_fast_settings(model, renderer.scene, settings)
+    return renderer
+
+
+def close_renderer(renderer: mujoco.Renderer | None) -> None:
+    """Close a renderer, ignoring the EGL errors some drivers raise at teardown."""
+    if renderer is None:
+        return
+    try:
+        renderer.close()
+    except Exception:  # noqa: BLE001 - teardown must not mask the caller's own errors
+        pass
+
+
+def camera_intrinsics(model: mujoco.MjModel, camera: int | str, height: int, width: int) -> np.ndarray:
+    """Pinhole ``K`` (3x3, pixels) of a MuJoCo camera rendered at ``height x width``.
+
+    MuJoCo's ``fovy`` is the vertical field of view; pixels are square.
+    """
+    cam_id = camera if isinstance(camera, int) else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    if cam_id < 0:
+        raise ValueError(f"camera {camera!r} not found in the model")
+    fovy = np.deg2rad(float(model.cam_fovy[cam_id]))
+    f = 0.5 * height / np.tan(0.5 * fovy)
+    return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+
+
+def camera_extrinsics(model: mujoco.MjModel, data: mujoco.MjData, camera: int | str,
+                      rotate_180: bool = False) -> np.ndarray:
+    """World-to-camera 4x4 transform in the OpenCV convention (+x right, +y down, +z forward).
+
+    MuJoCo cameras look down their -z axis with +y up, so y and z are flipped. With
+    ``rotate_180=True`` the image is assumed to have been rotated by 180 degrees after
+    rendering (as the Meta-World ``corner*`` envs do), which flips x and y as well.
+    """
+    cam_id = camera if isinstance(camera, int) else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    if cam_id < 0:
+        raise ValueError(f"camera {camera!r} not found in the model")
+    r_wc = data.cam_xmat[cam_id].reshape(3, 3)  # columns: camera axes in world frame
+    flip = np.diag([1.0, -1.0, -1.0])
+    if rotate_180:
+        flip = np.diag([-1.0, 1.0, -1.0])
+    r_cw = flip @ r_wc.T
+    t = -r_cw @ data.cam_xpos[cam_id]
+    out = np.eye(4)
+    out[:3, :3] = r_cw
+    out[:3, 3] = t
+    return out
