@@ -3,19 +3,30 @@
 All envs share one key layout (see :mod:`jopat_rl.keys` and ``docs/envs.md``):
 ``"pixels"`` uint8 ``[3, H, W]``, ``"state"`` float ``[S]``, ``("next", "success")`` bool ``[1]``.
 
-Simulator packages are optional extras, so the submodules import them lazily.
+Simulator packages are optional extras; they are imported when an env is built.
 """
 
+from jopat_rl.envs.libero import LIBERO_MAX_STEPS, LIBERO_SUITES, make_libero_env
 from jopat_rl.envs.metaworld import METAWORLD_CAMERAS, MetaWorldEnv, make_metaworld_env
 from jopat_rl.envs.rendering import RenderSettings, make_renderer
+from jopat_rl.envs.so101 import SO101SimEnv, make_so101_env
+from jopat_rl.envs.so101_robot import SimSO101Robot, SO101Kinematics, SO101RobotEnv
 from jopat_rl.envs.transforms import frame_history, with_frame_history
 
 __all__ = [
+    "LIBERO_MAX_STEPS",
+    "LIBERO_SUITES",
+    "make_libero_env",
     "METAWORLD_CAMERAS",
     "MetaWorldEnv",
     "make_metaworld_env",
     "RenderSettings",
     "make_renderer",
+    "SO101SimEnv",
+    "make_so101_env",
+    "SimSO101Robot",
+    "SO101Kinematics",
+    "SO101RobotEnv",
     "frame_history",
     "with_frame_history",
 ]
