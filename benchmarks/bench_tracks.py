@@ -15,7 +15,6 @@ import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import numpy as np
 import torch
 
 

@@ -2,7 +2,6 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 from torchrl.collectors import Collector  # noqa: E402

@@ -144,7 +144,6 @@ class SimSO101Robot:
 
     def get_observation(self) -> dict:
         self._check()
-        import mujoco  # noqa: F401
 
         d = self._sim.data
         obs = {f"{j}.pos": float(np.rad2deg(d.qpos[a])) for j, a in zip(_ARM, self._arm_qpos)}
