@@ -46,17 +46,22 @@ def test_every_variant_builds_and_trains_a_step(variant):
     assert ("track" in sample) == cfg.has_track and ("latent" in sample) == cfg.has_latent
 
 
+def _model_with_nonzero_heads(cfg):
+    """Zero-initialised heads block every gradient; perturb them so that gradients can flow."""
+    model = JOPATWorldModel(cfg)
+    for p in model.parameters():
+        if torch.count_nonzero(p) == 0:
+            torch.nn.init.normal_(p, std=0.02)
+    return model
+
+
 def _action_branch(name: str, model) -> bool:
     return name.startswith(("action_in.", "action_head.", "dit.t_embedders.action.")) or name == "dit.modality_embed.action"
 
 
 def test_action_free_batch_gives_zero_gradient_through_action_branch():
     cfg = JOPATConfig.tiny()
-    model = JOPATWorldModel(cfg)
-    # Non-zero heads so that gradients can flow everywhere they are allowed to.
-    for p in model.parameters():
-        if torch.count_nonzero(p) == 0:
-            torch.nn.init.normal_(p, std=0.02)
+    model = _model_with_nonzero_heads(cfg)
     batch = make_batch(cfg, 3, action_free=torch.ones(3, dtype=torch.bool))
     out, grads = _loss_and_grads(model, batch)
     assert out["loss_action"].item() == 0.0
@@ -74,10 +79,7 @@ def test_action_free_batch_gives_zero_gradient_through_action_branch():
 def test_actions_of_action_free_samples_never_matter():
     """Mixed batch: replacing the action-free samples' actions (even by NaN) changes nothing."""
     cfg = JOPATConfig.tiny()
-    model = JOPATWorldModel(cfg)
-    for p in model.parameters():
-        if torch.count_nonzero(p) == 0:
-            torch.nn.init.normal_(p, std=0.02)
+    model = _model_with_nonzero_heads(cfg)
     free = torch.tensor([False, True, False, True])
     a = make_batch(cfg, 4, action_free=free)
     b = a.clone()
@@ -94,10 +96,7 @@ def test_actions_of_action_free_samples_never_matter():
 
 def test_padding_masks_remove_steps_past_the_episode_end():
     cfg = JOPATConfig.tiny()
-    model = JOPATWorldModel(cfg)
-    for p in model.parameters():
-        if torch.count_nonzero(p) == 0:
-            torch.nn.init.normal_(p, std=0.02)
+    model = _model_with_nonzero_heads(cfg)
     a = make_batch(cfg, 2)
     a["action_mask"] = torch.arange(19).expand(2, 19) < 12
     a["track_mask"] = torch.arange(19).expand(2, 19) < 12

@@ -59,6 +59,16 @@ def masked_mean(err: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (err * mask).sum() / denom
 
 
+def _optional_mask(td: TensorDictBase, key: NestedKey, shape: tuple, device, default: bool = True) -> torch.Tensor:
+    """A boolean mask entry reshaped to ``shape``, or ``default`` everywhere when absent."""
+    mask = td.get(key, None)
+    if mask is None:
+        return torch.full(shape, default, dtype=torch.bool, device=device)
+    if mask.numel() != torch.Size(shape).numel():
+        raise ValueError(f"key {key!r}: expected shape {list(shape)}, got {list(mask.shape)}")
+    return mask.reshape(shape).bool()
+
+
 class JOPATLoss(LossModule):
     """Joint epsilon-MSE (actions, latents, tracks) + visibility BCE, with action-free masking.
 
@@ -130,18 +140,12 @@ class JOPATLoss(LossModule):
         x0, masks = {}, {}
         action = require(td, k.action_chunk)
         check_shape(str(k.action_chunk), action, (cfg.action_horizon, cfg.action_dim))
-        action_free = td.get(k.is_action_free, None)
-        action_free = (
-            torch.zeros(b, dtype=torch.bool, device=action.device)
-            if action_free is None
-            else action_free.reshape(b).bool()
-        )
+        action_free = _optional_mask(td, k.is_action_free, (b,), action.device, default=False)
         # Action-free samples may hold NaN placeholders; only labelled actions must be finite.
         check_finite(str(k.action_chunk), action[~action_free])
         action = torch.where(action_free[:, None, None], torch.zeros_like(action), action)
         x0["action"] = model.action_norm.normalize(action.float())
-        action_mask = td.get(k.action_mask, None)
-        action_mask = torch.ones(b, cfg.action_horizon, dtype=torch.bool, device=action.device) if action_mask is None else action_mask.reshape(b, cfg.action_horizon).bool()
+        action_mask = _optional_mask(td, k.action_mask, (b, cfg.action_horizon), action.device)
         masks["action"] = action_mask & ~action_free[:, None]
         masks["action_free"] = action_free
         if cfg.has_latent:
@@ -151,15 +155,13 @@ class JOPATLoss(LossModule):
                 latent = model.encode_future(require(td, k.future_pixels, " (or give future_latent)"))
             check_shape(str(k.future_latent), latent, shape)
             x0["latent"] = latent.float()
-            fm = td.get(k.future_mask, None)
-            masks["latent"] = torch.ones(b, dtype=torch.bool, device=latent.device) if fm is None else fm.reshape(b).bool()
+            masks["latent"] = _optional_mask(td, k.future_mask, (b,), latent.device)
         if cfg.has_track:
             tracks = require(td, k.tracks)
             check_shape(str(k.tracks), tracks, (cfg.track_horizon, cfg.num_track_points, 2))
             check_finite(str(k.tracks), tracks)
             x0["track"] = model.normalize_tracks(tracks.float())
-            tm = td.get(k.track_mask, None)
-            masks["track"] = torch.ones(b, cfg.track_horizon, dtype=torch.bool, device=tracks.device) if tm is None else tm.reshape(b, cfg.track_horizon).bool()
+            masks["track"] = _optional_mask(td, k.track_mask, (b, cfg.track_horizon), tracks.device)
         if cfg.has_visibility:
             vis = require(td, k.visibility)
             check_shape(str(k.visibility), vis, (cfg.track_horizon, cfg.num_track_points))
