@@ -1,5 +1,5 @@
-"""The JOPAT policy in real TorchRL rollouts of a MuJoCo pixel env (gymnasium HalfCheetah-v5,
-which never terminates early, so every chunk boundary is a replanning point).
+"""The JOPAT policy in real TorchRL rollouts of a MuJoCo pixel env (Meta-World reach-v3 with
+success termination off, so every chunk boundary is a replanning point).
 
 The model is called once per ``replan_interval=8`` env steps: a forward hook on the
 observation encoder (run exactly once per sampled chunk) counts the calls.
@@ -8,26 +8,24 @@ observation encoder (run exactly once per sampled chunk) counts the calls.
 import pytest
 import torch
 from torchrl.collectors import Collector
-from torchrl.envs import Compose, GymEnv, PermuteTransform, TransformedEnv
+from torchrl.envs import TransformedEnv
 
 from jopat_rl import JOPATConfig
+from jopat_rl.envs import make_metaworld_env
 from jopat_rl.modules import JOPATWorldModel, make_jopat_policy, make_policy_transforms
 
 
 def make_env(cfg):
-    base = GymEnv(
-        "HalfCheetah-v5", from_pixels=True, pixels_only=False, width=cfg.image_size, height=cfg.image_size
-    )
-    # [H, W, 3] -> [3, H, W], then o_{t-1:t} and the is_init flag the policy needs.
-    return TransformedEnv(base, Compose(PermuteTransform((-1, -3, -2), in_keys=["pixels"]), make_policy_transforms(cfg)))
+    base = make_metaworld_env("reach-v3", seed=0, image_size=cfg.image_size, terminate_on_success=False)
+    return TransformedEnv(base, make_policy_transforms(cfg))
 
 
 @pytest.fixture(scope="module")
 def cfg_and_model():
     torch.manual_seed(0)
-    cfg = JOPATConfig.tiny(action_dim=6)
+    cfg = JOPATConfig.tiny()
     model = JOPATWorldModel(cfg).eval()
-    model.action_norm.set_stats(-torch.ones(6), torch.ones(6))
+    model.action_norm.set_stats(-torch.ones(4), torch.ones(4))
     for p in model.action_head.parameters():  # non-trivial chunks
         torch.nn.init.normal_(p, std=0.5)
     return cfg, model

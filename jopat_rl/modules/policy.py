@@ -29,7 +29,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.envs import CatFrames, Compose, InitTracker, UnsqueezeTransform
+from torchrl.envs import Compose, InitTracker
 from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
 
 from jopat_rl import keys
@@ -170,17 +170,14 @@ def make_jopat_policy(
 
 
 def make_policy_transforms(cfg, pixels_key=keys.PIXELS, out_key=keys.PIXELS_HISTORY) -> Compose:
-    """``InitTracker`` + ``CatFrames(N=obs_history)`` stacking ``[3, H, W]`` frames into ``[T, 3, H, W]``.
+    """``InitTracker`` + the ``cfg.obs_history``-frame ``pixels_history`` the policy conditions on.
 
-    ``CatFrames`` concatenates along an existing dim, so each frame first gets a leading time
-    dim (``UnsqueezeTransform``). On reset ``CatFrames`` repeats the first frame, i.e.
-    ``o_{-1} = o_0``, matching the window convention of the training data.
+    See :func:`jopat_rl.envs.transforms.frame_history`: on reset the first frame is repeated,
+    i.e. ``o_{-1} = o_0``, matching the window convention of the training data.
     """
-    return Compose(
-        InitTracker(),
-        UnsqueezeTransform(dim=-4, in_keys=[pixels_key], out_keys=[out_key]),
-        CatFrames(N=cfg.obs_history, dim=-4, in_keys=[out_key], out_keys=[out_key], padding="same"),
-    )
+    from jopat_rl.envs.transforms import frame_history
+
+    return Compose(InitTracker(), frame_history(cfg.obs_history, pixels_key, out_key))
 
 
 __all__ = ["JOPATActor", "RecedingHorizonWrapper", "make_jopat_policy", "make_policy_transforms"]
