@@ -193,3 +193,38 @@ def test_save_and_load_round_trip_keeps_normalisation(tmp_path):
     torch.testing.assert_close(loaded.action_norm.scale, model.action_norm.scale)
     for (k, a), b in zip(model.state_dict().items(), loaded.state_dict().values()):
         torch.testing.assert_close(a, b, msg=k)
+
+
+def test_modules_compose_as_tensordict_modules():
+    from tensordict import TensorDict
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+
+    cfg = JOPATConfig.tiny()
+    model = JOPATWorldModel(cfg)
+    seq = TensorDictSequential(
+        TensorDictModule(model.obs_encoder, in_keys=["pixels_history"], out_keys=["obs_feature"]),
+        TensorDictModule(model.encode_future, in_keys=["future_pixels"], out_keys=["future_latent"]),
+    )
+    td = TensorDict(
+        {
+            "pixels_history": torch.randint(0, 256, (3, 2, 3, 64, 64), dtype=torch.uint8),
+            "future_pixels": torch.randint(0, 256, (3, 2, 3, 64, 64), dtype=torch.uint8),
+        },
+        batch_size=[3],
+    )
+    out = seq(td)
+    assert out["obs_feature"].shape == (3, 128) and out["future_latent"].shape == (3, 2, 4, 8, 8)
+
+
+def test_forward_dynamics_holds_actions_fixed():
+    torch.manual_seed(0)
+    cfg = JOPATConfig.tiny()
+    model = JOPATWorldModel(cfg)
+    model.action_norm.set_stats(-2 * torch.ones(4), 2 * torch.ones(4))
+    frames = torch.randint(0, 256, (2, 2, 3, 64, 64), dtype=torch.uint8)
+    actions = torch.rand(2, 19, 4) * 4 - 2
+    out = model.predict(frames, fixed_action=actions)
+    torch.testing.assert_close(out["action"], actions)
+    assert out["track"].shape == (2, 19, 100, 2) and out["latent"].shape == (2, 2, 4, 8, 8)
+    with pytest.raises(KeyError, match="cannot fix"):
+        JOPATWorldModel(cfg.replace(variant="action_only")).sample(torch.zeros(1, 128), fixed={"track": torch.zeros(1)})
