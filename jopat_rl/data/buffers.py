@@ -27,6 +27,7 @@ Example:
 from __future__ import annotations
 
 import os
+import warnings
 
 import torch
 from tensordict import TensorDict
@@ -121,23 +122,45 @@ def window_buffer(samples: TensorDict, store: FrameStore, scratch_dir: str | os.
 
 def mixed_buffer(demo: TensorDictReplayBuffer, video: TensorDictReplayBuffer, demo_fraction: float,
                  batch_size: int = 32) -> ReplayBufferEnsemble:
-    """``ReplayBufferEnsemble`` drawing each element from ``demo`` w.p. ``demo_fraction``.
+    """A :class:`MixedReplayBuffer`: each element comes from ``demo`` w.p. ``demo_fraction``.
 
-    The member buffers keep their own :class:`GatherFrames` transforms. The sampled batch carries
-    ``("index", "buffer_ids")``-style info from torchrl; ``is_action_free`` tells the sources apart.
+    The member buffers keep their own :class:`GatherFrames` transforms; ``buffer_id`` and
+    ``is_action_free`` tell the sources apart.
     """
     if not 0.0 <= demo_fraction <= 1.0:
         raise ValueError(f"demo_fraction: expected a value in [0, 1], got {demo_fraction}")
-    return MixedReplayBuffer(demo, video, p=[demo_fraction, 1.0 - demo_fraction],
-                             num_buffer_sampled=batch_size, batch_size=batch_size)
+    return MixedReplayBuffer(demo, video, demo_fraction, batch_size)
 
 
 class MixedReplayBuffer(ReplayBufferEnsemble):
-    """``ReplayBufferEnsemble`` whose ``sample()`` returns a flat ``[B]`` batch (sub-batches of one
-    are stacked as ``[B, 1]`` by torchrl) with ``buffer_id`` ``[B]`` (0 = demo, 1 = video)."""
+    """``ReplayBufferEnsemble`` of a demonstration and a video buffer, sampled at a fixed ratio.
 
-    def sample(self, *args, **kwargs):
-        td = super().sample(*args, **kwargs)
-        td = td.reshape(-1)
-        td.set("buffer_id", td.get(("index", "buffer_ids")))
-        return td.exclude("index")
+    torchrl's ensemble picks a member per element and samples each one separately, i.e.
+    ``B`` storage reads and transforms per batch. This draws the number of demonstration
+    elements ``n ~ Binomial(B, demo_fraction)`` and takes one sub-batch from each member
+    instead: the same distribution of batch compositions, two reads per batch. The batch is
+    a flat ``[B]`` TensorDict with ``buffer_id`` ``[B]`` (0 = demo, 1 = video), in random order.
+    """
+
+    def __init__(self, demo, video, demo_fraction: float, batch_size: int, generator: torch.Generator | None = None):
+        super().__init__(demo, video, p=[demo_fraction, 1.0 - demo_fraction],
+                         num_buffer_sampled=batch_size, batch_size=batch_size)
+        self.members = (demo, video)
+        self.demo_fraction = float(demo_fraction)
+        self.mixed_batch_size = int(batch_size)
+        self.generator = generator
+
+    def sample(self, batch_size: int | None = None) -> TensorDict:
+        b = int(batch_size or self.mixed_batch_size)
+        n_demo = int(torch.binomial(torch.tensor(float(b)), torch.tensor(self.demo_fraction), generator=self.generator))
+        parts = []
+        for buffer_id, (rb, n) in enumerate(zip(self.members, (n_demo, b - n_demo))):
+            if n:
+                with warnings.catch_warnings():  # the member's own batch_size is overridden on purpose
+                    warnings.filterwarnings("ignore", message="Got conflicting batch_sizes")
+                    td = rb.sample(n)
+                td = td.reshape(-1).exclude("index")
+                td.set("buffer_id", torch.full((n,), buffer_id, dtype=torch.long))
+                parts.append(td)
+        td = torch.cat(parts)
+        return td[torch.randperm(b, generator=self.generator)]
