@@ -85,6 +85,8 @@ class MetaWorldEnv(EnvBase):
             ``qvel``, and the camera's ``cam_intrinsics [3, 3]`` (pixels) and
             ``cam_extrinsics [4, 4]`` (world-to-camera, OpenCV axes, consistent with the
             rotated image), enough to project points into ``"pixels"``.
+        perturbations: OOD perturbations (:mod:`jopat_rl.envs.perturbations`), seeded with
+            ``seed`` (re-seeded by ``set_seed``); model edits are compiled in at construction.
     """
 
     batch_locked = True
@@ -103,6 +105,7 @@ class MetaWorldEnv(EnvBase):
         rotate_180: bool | None = None,
         sim_state: bool = False,
         device: str | torch.device = "cpu",
+        perturbations: Sequence = (),
     ):
         import metaworld  # local import: the extra is optional
 
@@ -127,6 +130,10 @@ class MetaWorldEnv(EnvBase):
         self.layout = layout
         self._env = self._benchmark.train_classes[task]()
         self._env.set_task(self._tasks[0 if layout is None else layout])
+        from jopat_rl.envs.perturbations import PerturbationSet
+
+        self.perturbations = PerturbationSet(perturbations, seed)
+        self.perturbations.build(self)  # MjSpec edits (inserted bodies) before anything is rendered
         self.max_steps = int(max_steps if max_steps is not None else self._env.max_path_length)
         self._env.max_path_length = self.max_steps
         self._renderer = None
@@ -212,7 +219,9 @@ class MetaWorldEnv(EnvBase):
         idx = self.layout if self.layout is not None else int(self._rng.integers(len(self._tasks)))
         self.current_layout = idx
         self._env.set_task(self._tasks[idx])
+        self.perturbations.before_reset(self)
         state, _ = self._env.reset()
+        self.perturbations.after_reset(self)
         out = self._observation(state, False)
         flag = torch.zeros(1, dtype=torch.bool, device=self.device)
         out.update(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone())
@@ -223,6 +232,7 @@ class MetaWorldEnv(EnvBase):
         if action.shape[-1] != 4:
             raise ValueError(f"key 'action': expected shape [..., 4], got {tuple(action.shape)}")
         action = np.clip(action.detach().cpu().numpy().astype(np.float32), -1.0, 1.0)
+        self.perturbations.before_step(self)
         state, reward, _, _, info = self._env.step(action)
         success = bool(info.get("success", 0.0) >= 1.0)
         terminated = success and self.terminate_on_success
@@ -238,6 +248,7 @@ class MetaWorldEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
+        self.perturbations.seed(seed)
         if seed is not None:
             self._env.seed(int(seed))
 
