@@ -20,6 +20,7 @@ Example (state-only Meta-World with the scripted expert, about 2 s):
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -29,6 +30,7 @@ from typing import Callable, Iterable, Mapping, Sequence
 import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
+from torchrl.data import Categorical
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import RandomPolicy
 
@@ -43,7 +45,15 @@ __all__ = [
     "episode_stats",
     "TABLE1_COLUMNS",
     "MP4Logger",
+    "FaultGuard",
+    "FAULT_CODE",
+    "FAULT_REASONS",
 ]
+
+log = logging.getLogger(__name__)
+
+FAULT_CODE = "fault_code"  # int64 [1] in every step of a FaultGuard env: 0 = ok, else FAULT_REASONS
+FAULT_REASONS = {1: "exception in step", 2: "non-finite values", 3: "MuJoCo warning (unstable simulation)"}
 
 TABLE1_COLUMNS = ("Spatial", "Object", "Goal", "Long")
 
@@ -85,6 +95,11 @@ class TaskResult:
     lengths: list[int] = field(default_factory=list)
     success_flags: list[bool] = field(default_factory=list)
     seconds: float = 0.0
+    faults: list[str] = field(default_factory=list)  # one "episode i: reason" per faulted episode
+
+    @property
+    def num_faults(self) -> int:
+        return len(self.faults)
 
     @property
     def success_rate(self) -> float:
@@ -113,13 +128,16 @@ class EvalReport:
         return iter(self.results.values())
 
     def table(self) -> str:
-        """Markdown table: task, SR, 95% Wilson CI, successes/episodes, mean length."""
-        lines = ["| Task | SR (%) | 95% CI (%) | Successes | Mean length |", "|---|---:|---:|---:|---:|"]
+        """Markdown table: task, SR, 95% Wilson CI, successes/episodes, mean length
+        (and a ``Faults`` column when any episode ended in a simulator fault)."""
+        faults = any(r.faults for r in self.results.values())
+        lines = ["| Task | SR (%) | 95% CI (%) | Successes | Mean length |" + (" Faults |" if faults else ""),
+                 "|---|---:|---:|---:|---:|" + ("---:|" if faults else "")]
         for r in self.results.values():
             lo, hi = r.ci95
             lines.append(
                 f"| {r.task} | {100 * r.success_rate:.1f} | [{100 * lo:.1f}, {100 * hi:.1f}] "
-                f"| {r.successes}/{r.episodes} | {r.mean_length:.1f} |"
+                f"| {r.successes}/{r.episodes} | {r.mean_length:.1f} |" + (f" {r.num_faults} |" if faults else "")
             )
         return "\n".join(lines)
 
@@ -184,17 +202,130 @@ def episode_stats(batch: TensorDictBase, success_key=("next", SUCCESS)) -> tuple
     return flags, lengths
 
 
-def _build_env(env_factory: Callable[..., EnvBase], task, seed: int, num_envs: int, parallel: bool) -> EnvBase:
+def _build_env(env_factory: Callable[..., EnvBase], task, seed: int, num_envs: int, parallel: bool,
+               fault_tolerant: bool = False) -> tuple[EnvBase, list]:
+    guards: list[FaultGuard] = []
+
     def make(i: int):
         kwargs = {"seed": seed + i}
         if task is not None:
             kwargs["task"] = task
-        return lambda: env_factory(**kwargs)
+
+        def build():
+            env = env_factory(**kwargs)
+            if fault_tolerant:
+                env = FaultGuard(env)
+                guards.append(env)  # only reachable in this process (num_envs == 1 or SerialEnv)
+            return env
+
+        return build
 
     if num_envs == 1:
-        return make(0)()
+        return make(0)(), guards
     cls = ParallelEnv if parallel else SerialEnv
-    return cls(num_envs, [make(i) for i in range(num_envs)])
+    return cls(num_envs, [make(i) for i in range(num_envs)]), guards
+
+
+class FaultGuard(EnvBase):
+    """Ends an episode as a failure, instead of crashing the run, when the simulator faults.
+
+    Wraps one unbatched env. A step that raises, returns NaN/inf in any float entry (state,
+    qpos, reward, ...), or makes MuJoCo count a new warning (``mjData.warning``: bad
+    qpos/qvel/qacc, i.e. the simulation went unstable and MuJoCo silently reset it) is replaced
+    by the last good observation with ``terminated = done = True``, ``success = False``,
+    ``reward = 0`` and ``fault_code`` set (:data:`FAULT_REASONS`). The reason, episode and step go
+    to :attr:`faults` and the log; the next ``reset`` starts a fresh episode, so an evaluation
+    continues. MuJoCo warnings are read from the first ``mj_data`` found on the env or its
+    ``base_env``. Exceptions in ``reset`` are not absorbed (there is no observation to return).
+    """
+
+    def __init__(self, env: EnvBase, check_warnings: bool = True):
+        if env.batch_size != torch.Size([]):
+            raise ValueError(f"FaultGuard wraps one unbatched env, got batch_size={tuple(env.batch_size)}")
+        super().__init__(device=env.device, batch_size=env.batch_size)
+        self.env = env
+        self.full_observation_spec = env.full_observation_spec.clone()
+        self.full_action_spec = env.full_action_spec.clone()
+        self.full_reward_spec = env.full_reward_spec.clone()
+        self.full_done_spec = env.full_done_spec.clone()
+        self.full_state_spec = env.full_state_spec.clone()
+        self.observation_spec[FAULT_CODE] = Categorical(len(FAULT_REASONS) + 1, shape=(1,), dtype=torch.int64,
+                                                        device=env.device)
+        self.check_warnings = check_warnings
+        self.faults: list[dict] = []
+        self._last: TensorDictBase | None = None
+        self._episode = -1
+        self._t = 0
+
+    def _mj_data(self):
+        e = self.env
+        for _ in range(8):
+            d = getattr(e, "mj_data", None)
+            if d is not None:
+                return d
+            e = getattr(e, "base_env", None)
+            if e is None:
+                return None
+        return None
+
+    def _warning_counts(self):
+        d = self._mj_data() if self.check_warnings else None
+        return None if d is None else [int(w.number) for w in d.warning]
+
+    def _with_code(self, td: TensorDictBase, code: int) -> TensorDictBase:
+        td.set(FAULT_CODE, torch.full((1,), code, dtype=torch.int64, device=self.device))
+        return td
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        out = self.env.reset(**kwargs)
+        self._episode += 1
+        self._t = 0
+        self._last = out.exclude(*[k for k in out.keys() if k in self.full_done_spec.keys()]).clone()
+        return self._with_code(out, 0)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._t += 1
+        before = self._warning_counts()
+        code, reason, out = 0, "", None
+        try:
+            out = self.env.step(tensordict.copy()).get("next")
+        except Exception as err:  # noqa: BLE001 - any simulator error ends the episode, not the run
+            code, reason = 1, f"{type(err).__name__}: {err}"
+        if out is not None:
+            bad = [str(k) for k, v in out.items(True, True)
+                   if isinstance(v, torch.Tensor) and v.is_floating_point() and not torch.isfinite(v).all()]
+            after = self._warning_counts()
+            if bad:
+                code, reason = 2, f"non-finite values in {bad}"
+            elif before is not None and after is not None and any(a > b for a, b in zip(after, before)):
+                import mujoco
+
+                names = [mujoco.mjtWarning(i).name for i, (a, b) in enumerate(zip(after, before)) if a > b]
+                code, reason = 3, f"MuJoCo warning {names}"
+        if code == 0:
+            self._last = out.exclude(*[k for k in out.keys() if k in self.full_done_spec.keys()
+                                       or k in self.full_reward_spec.keys()]).clone()
+            return self._with_code(out, 0)
+        self.faults.append({"episode": self._episode, "step": self._t, "code": code, "reason": reason})
+        log.warning("simulator fault in episode %d at step %d (%s); the episode ends as a failure",
+                    self._episode, self._t, reason)
+        fail = self._last.clone()
+        fail.update(self.full_reward_spec.zero())
+        for key in self.full_done_spec.keys(True, True):
+            flag = key[-1] if isinstance(key, tuple) else key
+            fail.set(key, torch.full(self.full_done_spec[key].shape, flag in ("done", "terminated"),
+                                     dtype=torch.bool, device=self.device))
+        if SUCCESS in fail.keys():
+            fail.set(SUCCESS, torch.zeros_like(fail.get(SUCCESS)))
+        return self._with_code(fail, code)
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.env.set_seed(seed)
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        if not self.env.is_closed:
+            self.env.close()
+        super().close(raise_if_closed=raise_if_closed)
 
 
 def evaluate(
@@ -211,6 +342,7 @@ def evaluate(
     success_key=("next", SUCCESS),
     frames_per_batch: int = 200,
     progress: bool = False,
+    fault_tolerant: bool = True,
 ) -> EvalReport:
     """Evaluate ``policy`` for ``episodes`` episodes per seed on every task.
 
@@ -229,6 +361,9 @@ def evaluate(
             (the ``video_key`` frames of the whole run) under ``video_dir``.
         frames_per_batch: collector polling granularity.
         progress: print one line per finished (task, seed).
+        fault_tolerant: wrap every env in :class:`FaultGuard`: a step that raises or goes
+            numerically unstable ends that episode as a failure, recorded in
+            ``TaskResult.faults``, and the evaluation continues.
 
     Returns:
         :class:`EvalReport`; ``report.table()`` gives the per-task table with 95% Wilson
@@ -250,9 +385,10 @@ def evaluate(
     for task in tasks:
         flags: list[bool] = []
         lengths: list[int] = []
+        faults: list[str] = []
         t0 = time.perf_counter()
         for seed in seeds:
-            env = _build_env(env_factory, task, int(seed), num_envs, parallel)
+            env, guards = _build_env(env_factory, task, int(seed), num_envs, parallel, fault_tolerant)
             recorder = None
             if video_dir is not None:
                 env, recorder = _attach_recorder(env, video_dir, f"{task or 'env'}_seed{seed}", video_key)
@@ -280,10 +416,13 @@ def evaluate(
             if success_key not in batch.keys(True):
                 raise KeyError(f"the env must output {success_key!r}; the batch has {list(batch.keys(True, True))}")
             f, lens = episode_stats(batch, success_key)
+            if ("next", FAULT_CODE) in batch.keys(True):
+                faults += _fault_reasons(batch, guards, len(flags), seed, episodes)
             flags += f[:episodes]
             lengths += lens[:episodes]
             if progress:
-                print(f"[evaluate] {task} seed={seed}: {sum(f[:episodes])}/{episodes} successes")
+                print(f"[evaluate] {task} seed={seed}: {sum(f[:episodes])}/{episodes} successes"
+                      + (f", {len(faults)} faults so far" if faults else ""))
         name = task if task is not None else "env"
         results[name] = TaskResult(
             task=name,
@@ -293,8 +432,23 @@ def evaluate(
             lengths=lengths,
             success_flags=flags,
             seconds=time.perf_counter() - t0,
+            faults=faults,
         )
     return EvalReport(results)
+
+
+def _fault_reasons(batch: TensorDictBase, guards: list, offset: int, seed: int, episodes: int) -> list[str]:
+    """``"episode i (seed s): reason"`` for every trajectory of ``batch`` that ended in a fault."""
+    ids = batch.get(("collector", "traj_ids")).reshape(-1)
+    codes = batch.get(("next", FAULT_CODE)).reshape(ids.shape[0], -1).amax(-1)
+    records = [r for g in guards for r in g.faults] if len(guards) == 1 else []
+    out = []
+    for i, traj in enumerate(torch.unique_consecutive(ids)[:episodes].tolist()):
+        code = int(codes[ids == traj].max())
+        if code:
+            reason = records.pop(0)["reason"] if records else FAULT_REASONS.get(code, f"fault code {code}")
+            out.append(f"episode {offset + i} (seed {seed}): {reason}")
+    return out
 
 
 class MP4Logger:

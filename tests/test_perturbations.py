@@ -137,8 +137,8 @@ def test_widen_init_range_bounds_and_expert_still_works():
     plain = make_metaworld_env("push-v3", seed=0, pixels=False, layout=2)
     base_xy = plain.reset()["state"][4:6].numpy()
     plain.close()
-    w = WidenInitRange(margin=0.05)
-    env = make_metaworld_env("push-v3", seed=0, pixels=False, layout=2, perturbations=[w])
+    env = make_metaworld_env("push-v3", seed=0, pixels=False, layout=2, perturbations=[WidenInitRange(margin=0.05)])
+    w = env.perturbations.items[0]  # the env's own copy
     offs = []
     for _ in range(4):
         xy = env.reset()["state"][4:6].numpy()

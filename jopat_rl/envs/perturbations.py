@@ -50,6 +50,7 @@ Example:
 """
 from __future__ import annotations
 
+import copy
 import zlib
 from dataclasses import asdict, dataclass, field
 from typing import Any, Sequence
@@ -157,15 +158,18 @@ def rebuild_with_spec_edits(env, perturbations: Sequence[Perturbation]) -> None:
 
 
 class PerturbationSet:
-    """An ordered list of perturbations with one seeded generator each (see module docstring)."""
+    """An ordered list of perturbations with one seeded generator each (see module docstring).
+
+    Each env works on its own (shallow) copies, so one list can be given to an env factory that
+    builds many envs; ``env.perturbations.items`` are the live copies.
+    """
 
     def __init__(self, perturbations: Sequence[Perturbation] = (), seed: int | None = 0):
-        self.items = list(perturbations)
-        names = [p.name for p in self.items]
-        for p in self.items:
+        for p in perturbations:
             if not isinstance(p, Perturbation):
                 raise TypeError(f"perturbations: expected Perturbation objects, got {type(p).__name__}")
-        self.names = names
+        self.items = [copy.copy(p) for p in perturbations]
+        self.names = [p.name for p in self.items]
         self.seed(seed)
 
     def __iter__(self):
