@@ -44,7 +44,42 @@ from tensordict import TensorDict
 from jopat_rl import keys as K
 
 __all__ = ["Episode", "decode_video", "VideoFolderSource", "LeRobotSource", "MetaWorldRolloutSource",
-           "EpisodeListSource"]
+           "EpisodeListSource", "DataError", "CorruptVideoError", "validate_episode"]
+
+
+class DataError(ValueError):
+    """Bad input data; the message names the file and/or episode."""
+
+
+class CorruptVideoError(DataError):
+    """A video file cannot be decoded, or decodes to fewer frames than it declares."""
+
+
+def validate_episode(data: TensorDict, where: str, size: tuple[int, int] | None = None) -> None:
+    """Raise :class:`DataError` (prefixed with ``where``, e.g. ``"episode 3 (clip.mp4)"``) unless
+    ``pixels`` is uint8 ``[T, 3, H, W]`` (``size = (W, H)`` if given) and every other float entry is
+    finite with ``T`` rows."""
+    px = data.get(K.PIXELS, None)
+    if px is None:
+        raise DataError(f"{where}: no {K.PIXELS!r} entry; has {sorted(map(str, data.keys()))}")
+    shape = tuple(px.shape)
+    if px.ndim != 4 or shape[1] != 3:
+        hint = " (channels last? expected channels first [T, 3, H, W])" if px.ndim == 4 and shape[-1] == 3 else ""
+        raise DataError(f"{where}: {K.PIXELS!r}: expected [T, 3, H, W], got {list(shape)}{hint}")
+    if px.dtype != torch.uint8:
+        raise DataError(f"{where}: {K.PIXELS!r}: expected dtype uint8 (0-255), got {px.dtype}")
+    if size is not None and (shape[3], shape[2]) != tuple(size):
+        raise DataError(f"{where}: {K.PIXELS!r}: expected frames of W x H = {size[0]} x {size[1]}, "
+                        f"got {shape[3]} x {shape[2]}")
+    for key, value in data.items(True, True):
+        if key == K.PIXELS or not isinstance(value, torch.Tensor):
+            continue
+        if value.shape[0] != shape[0]:
+            raise DataError(f"{where}: {key!r} has {value.shape[0]} rows but there are {shape[0]} frames")
+        if value.is_floating_point() and not torch.isfinite(value).all():
+            bad = (~torch.isfinite(value)).reshape(value.shape[0], -1).any(-1).nonzero().reshape(-1)
+            raise DataError(f"{where}: {key!r} has NaN or inf at rows {bad[:10].tolist()}"
+                            f"{' ...' if len(bad) > 10 else ''} ({len(bad)} of {value.shape[0]})")
 
 
 @dataclass
@@ -93,20 +128,29 @@ def decode_video(path: str | os.PathLike, fps: float | None = None, size: tuple[
     seconds (inclusive, default: whole video). Returns ``(frames, fps_out)``."""
     import av
 
-    with av.open(str(path)) as c:
-        stream = c.streams.video[0]
-        src_fps = float(stream.average_rate) if stream.average_rate else None
-        frames, times = [], []
-        for fr in c.decode(stream):
-            t = float(fr.time) if fr.time is not None else len(times) / (src_fps or 30.0)
-            if start is not None and t < start - 1e-3:
-                continue
-            if end is not None and t > end + 1e-3:
-                break
-            frames.append(fr.to_ndarray(format="rgb24"))
-            times.append(t)
+    frames, times = [], []
+    try:
+        with av.open(str(path)) as c:
+            if not c.streams.video:
+                raise CorruptVideoError(f"{path}: no video stream")
+            stream = c.streams.video[0]
+            src_fps = float(stream.average_rate) if stream.average_rate else None
+            declared = int(stream.frames or 0)
+            for fr in c.decode(stream):
+                t = float(fr.time) if fr.time is not None else len(times) / (src_fps or 30.0)
+                if start is not None and t < start - 1e-3:
+                    continue
+                if end is not None and t > end + 1e-3:
+                    break
+                frames.append(fr.to_ndarray(format="rgb24"))
+                times.append(t)
+    except av.error.FFmpegError as err:
+        raise CorruptVideoError(f"{path}: corrupt or truncated video, decoding failed after {len(frames)} "
+                                f"frames: {err}") from err
     if not frames:
-        raise ValueError(f"{path}: no video frames decoded (start={start}, end={end})")
+        raise CorruptVideoError(f"{path}: no video frames decoded (start={start}, end={end})")
+    if start is None and end is None and declared and len(frames) < declared:
+        raise CorruptVideoError(f"{path}: truncated video: {len(frames)} of the {declared} declared frames decoded")
     arr, times = np.stack(frames), np.asarray(times)
     out_fps = src_fps or (len(times) - 1) / max(times[-1] - times[0], 1e-6)
     if fps is not None:
@@ -141,8 +185,13 @@ class VideoFolderSource:
         return len(self.files)
 
     def load(self, episode_id: int) -> Episode:
-        frames, fps = decode_video(self.files[episode_id], fps=self.fps, size=self.size)
-        return Episode(episode_id, TensorDict({K.PIXELS: frames}, [frames.shape[0]]), fps, self.files[episode_id].name)
+        try:
+            frames, fps = decode_video(self.files[episode_id], fps=self.fps, size=self.size)
+        except CorruptVideoError as err:
+            raise CorruptVideoError(f"episode {episode_id}: {err}") from err
+        data = TensorDict({K.PIXELS: frames}, [frames.shape[0]])
+        validate_episode(data, f"episode {episode_id} ({self.files[episode_id]})")
+        return Episode(episode_id, data, fps, self.files[episode_id].name)
 
     def default_tracker(self):
         from jopat_rl.tracks.lucas_kanade import LucasKanadeTracker
@@ -158,10 +207,16 @@ class LeRobotSource:
         camera_key: the video feature to use, e.g. ``"observation.images.front"``.
         action_key: the action feature (``None`` for action-free use).
         size: ``(W, H)`` output size (default: native).
+        state_key: optional proprioception feature (e.g. ``"observation.state"``), loaded as ``state``.
+
+    Bad data raises :class:`DataError` naming the dataset file and episode: a feature missing from
+    the parquet data, an episode whose row range or decoded frame count disagrees with the metadata,
+    NaN/inf in actions or states, corrupt or truncated video (:class:`CorruptVideoError`).
     """
 
     def __init__(self, repo_id: str, root: str | os.PathLike, camera_key: str | None = None,
-                 action_key: str | None = "action", size: tuple[int, int] | None = None):
+                 action_key: str | None = "action", size: tuple[int, int] | None = None,
+                 state_key: str | None = None):
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
         self.dataset = LeRobotDataset(repo_id, root=root, video_backend="pyav")
@@ -176,8 +231,30 @@ class LeRobotSource:
             raise KeyError(f"{repo_id}: camera_key {camera_key!r} not in features {list(meta.features)}")
         if action_key is not None and action_key not in meta.features:
             raise KeyError(f"{repo_id}: action_key {action_key!r} not in features {list(meta.features)}")
-        self.camera_key, self.action_key, self.size = camera_key, action_key, size
+        if state_key is not None and state_key not in meta.features:
+            raise KeyError(f"{repo_id}: state_key {state_key!r} not in features {list(meta.features)}")
+        self.camera_key, self.action_key, self.size, self.state_key = camera_key, action_key, size, state_key
+        self.repo_id = repo_id
         self.is_video = camera_key in meta.video_keys
+        wanted = [k for k in (action_key, state_key, None if self.is_video else camera_key, "episode_index")
+                  if k is not None]
+        import pyarrow.parquet as pq
+
+        for f in sorted((self.root / "data").rglob("*.parquet")):  # the files themselves, not the declared schema
+            try:
+                columns = set(pq.read_schema(f).names)
+            except Exception as err:  # noqa: BLE001
+                raise DataError(f"{repo_id}: {f}: unreadable parquet file ({err})") from err
+            missing = [k for k in wanted if k not in columns]
+            if missing:
+                raise DataError(f"{repo_id}: {f}: columns {missing} are declared in meta/info.json but missing "
+                                f"from this data file; it has {sorted(columns)}")
+
+    def _data_file(self, episode_id: int) -> str:
+        try:
+            return str(self.dataset.meta.get_data_file_path(int(episode_id)))
+        except Exception:  # noqa: BLE001 - only used in messages
+            return "data/*.parquet"
 
     def episode_ids(self) -> list[int]:
         return [int(e) for e in self.dataset.meta.episodes["episode_index"]]
@@ -189,13 +266,28 @@ class LeRobotSource:
         meta = self.dataset.meta
         ep = meta.episodes[int(episode_id)]
         lo, hi = int(ep["dataset_from_index"]), int(ep["dataset_to_index"])
+        where = f"{self.repo_id} episode {episode_id} ({self._data_file(episode_id)})"
+        n_rows = len(self.dataset.hf_dataset)
+        if hi > n_rows or lo >= hi:
+            raise DataError(f"{where}: meta/episodes says rows [{lo}, {hi}) but the data has {n_rows} rows "
+                            "(truncated or mismatched parquet)")
         rows = self.dataset.hf_dataset.select(range(lo, hi))
+        ep_col = np.asarray(rows.with_format("numpy")["episode_index"]).reshape(-1)
+        if (ep_col != int(episode_id)).any():
+            raise DataError(f"{where}: rows [{lo}, {hi}) hold episode_index {sorted(set(ep_col.tolist()))[:5]}, "
+                            f"not {episode_id} (mismatched metadata and data)")
         T = hi - lo
         if self.is_video:
             k = self.camera_key
             t0, t1 = float(ep[f"videos/{k}/from_timestamp"]), float(ep[f"videos/{k}/to_timestamp"])
-            frames, _ = decode_video(self.root / meta.get_video_file_path(int(episode_id), k), fps=meta.fps,
-                                     start=t0, end=t1 - 0.5 / meta.fps, size=self.size)
+            video = self.root / meta.get_video_file_path(int(episode_id), k)
+            try:
+                frames, _ = decode_video(video, fps=meta.fps, start=t0, end=t1 - 0.5 / meta.fps, size=self.size)
+            except CorruptVideoError as err:
+                raise CorruptVideoError(f"{self.repo_id} episode {episode_id}: {err}") from err
+            if frames.shape[0] != T:
+                raise CorruptVideoError(f"{self.repo_id} episode {episode_id}: {video}: {T} rows but "
+                                        f"{frames.shape[0]} decoded frames of {k} (truncated or corrupt video?)")
         else:  # image features stored in parquet
             imgs = [np.asarray(x) for x in rows.with_format("numpy")[self.camera_key]]
             arr = np.stack(imgs)
@@ -205,11 +297,14 @@ class LeRobotSource:
                 arr = arr.transpose(0, 2, 3, 1)
             frames = torch.from_numpy(np.ascontiguousarray(_resize(arr, self.size).transpose(0, 3, 1, 2)))
         if frames.shape[0] != T:
-            raise ValueError(f"episode {episode_id}: {T} rows but {frames.shape[0]} decoded frames of {self.camera_key}")
+            raise DataError(f"{where}: {T} rows but {frames.shape[0]} frames of {self.camera_key}")
         d = {K.PIXELS: frames}
-        if self.action_key is not None:
-            d[K.ACTION] = torch.as_tensor(np.stack(rows.with_format("numpy")[self.action_key])).float()
-        return Episode(int(episode_id), TensorDict(d, [T]), float(meta.fps), f"episode_{episode_id}")
+        for key, out in ((self.action_key, K.ACTION), (self.state_key, K.STATE)):
+            if key is not None:
+                d[out] = torch.as_tensor(np.stack(rows.with_format("numpy")[key]).astype(np.float32))
+        data = TensorDict(d, [T])
+        validate_episode(data, where)
+        return Episode(int(episode_id), data, float(meta.fps), f"episode_{episode_id}")
 
     def default_tracker(self):
         from jopat_rl.tracks.lucas_kanade import LucasKanadeTracker
@@ -220,8 +315,10 @@ class LeRobotSource:
 class EpisodeListSource:
     """In-memory episodes (TensorDicts ``[T]``); ids are list positions. Handy for tests and tools."""
 
-    def __init__(self, episodes: Sequence[TensorDict], fps: float = 10.0, tracker=None):
+    def __init__(self, episodes: Sequence[TensorDict], fps: float = 10.0, tracker=None,
+                 size: tuple[int, int] | None = None, validate: bool = True):
         self.episodes, self.fps, self._tracker = list(episodes), fps, tracker
+        self.size, self.validate = size, validate
 
     def episode_ids(self) -> list[int]:
         return list(range(len(self.episodes)))
@@ -230,6 +327,8 @@ class EpisodeListSource:
         return len(self.episodes)
 
     def load(self, episode_id: int) -> Episode:
+        if self.validate:
+            validate_episode(self.episodes[episode_id], f"episode {episode_id}", self.size)
         return Episode(episode_id, self.episodes[episode_id], self.fps, f"episode_{episode_id}")
 
     def default_tracker(self):
