@@ -79,7 +79,8 @@ def test_without_guard_the_error_propagates():
         evaluate("random", lambda seed: CountingEnv("raise", bad_episode=0), episodes=2, fault_tolerant=False)
 
 
-def test_metaworld_exception_and_mujoco_instability_are_failures_not_crashes():
+def test_metaworld_exception_and_mujoco_instability_are_failures_not_crashes(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo appends its warnings to ./MUJOCO_LOG.TXT
     expert = {"reach-v3": make_metaworld_expert("reach-v3")}
     raising = partial(make_metaworld_env, pixels=False,
                       perturbations=[SimFault(kind="raise", at_step=5, episodes=(1,))])
