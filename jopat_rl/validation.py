@@ -18,6 +18,12 @@ def check_shape(key: str, x: torch.Tensor, trailing: Sequence[int], batch_dims: 
         raise ValueError(f"key {key!r}: expected shape {expected}, got {list(x.shape)}")
 
 
+def check_uint8(key: str, x: torch.Tensor) -> None:
+    """Frames are ``uint8`` 0-255: a float tensor could be in [0, 1] or 0-255, and guessing is silent."""
+    if x.dtype != torch.uint8:
+        raise TypeError(f"key {key!r}: expected dtype torch.uint8 (RGB 0-255), got {x.dtype}")
+
+
 def check_finite(key: str, x: torch.Tensor) -> None:
     if x.is_floating_point() and not torch.isfinite(x).all():
         bad = (~torch.isfinite(x)).sum().item()
@@ -33,4 +39,4 @@ def require(td, key, hint: str = ""):
     return value
 
 
-__all__ = ["check_shape", "check_finite", "require"]
+__all__ = ["check_shape", "check_uint8", "check_finite", "require"]

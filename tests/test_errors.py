@@ -42,6 +42,14 @@ def test_track_grid_not_matching_config(setup):
         loss(batch)
 
 
+def test_float_frames_are_refused(setup):
+    cfg, _, loss = setup
+    batch = make_batch(cfg, 2)
+    batch["future_pixels"] = batch["future_pixels"].float()
+    with pytest.raises(TypeError, match=r"'future_pixels': expected dtype torch.uint8"):
+        loss(batch)
+
+
 def test_nan_actions(setup):
     cfg, _, loss = setup
     batch = make_batch(cfg, 2)

@@ -218,8 +218,6 @@ def test_wrong_images_at_the_policy_boundary(policy):
         policy(_policy_td(torch.zeros(1, 2, 3, 32, 32, dtype=torch.uint8)))  # size
 
 
-@pytest.mark.xfail(strict=True, reason="known gap, needs jopat_rl/modules (not in this change): JOPATActor and "
-                                       "JOPATLoss accept float pixels in [0, 1] as if they were 0-255")
 def test_float_pixels_at_the_policy_boundary(policy):
     with pytest.raises((TypeError, ValueError), match="uint8"):
         policy(_policy_td(torch.rand(1, 2, 3, 64, 64)))

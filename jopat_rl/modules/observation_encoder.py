@@ -25,7 +25,7 @@ from torch import nn
 
 from jopat_rl.config import JOPATConfig
 from jopat_rl.modules.task_encoder import make_task_encoder
-from jopat_rl.validation import check_finite, check_shape
+from jopat_rl.validation import check_finite, check_shape, check_uint8
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -102,10 +102,9 @@ class ObservationEncoder(nn.Module):
         cfg = self.cfg
         s = cfg.image_size
         check_shape("pixels_history", pixels_history, (cfg.obs_history, 3, s, s))
+        check_uint8("pixels_history", pixels_history)
         b = pixels_history.shape[0]
-        frames = pixels_history.flatten(0, 1)
-        if frames.dtype == torch.uint8:
-            frames = frames.float() / 255.0
+        frames = pixels_history.flatten(0, 1).float() / 255.0
         frames = (frames - self.mean) / self.std
         feats = [self.backbone(frames).view(b, -1)]
         if self.state_proj is not None:

@@ -38,7 +38,7 @@ from jopat_rl.modules.latent_encoder import LatentHead, LatentPatchifier, make_l
 from jopat_rl.modules.normalizer import Normalizer
 from jopat_rl.modules.observation_encoder import ObservationEncoder
 from jopat_rl.modules.track_patchifier import TrackHead, TrackPatchifier, VisibilityHead
-from jopat_rl.validation import check_shape
+from jopat_rl.validation import check_shape, check_uint8
 
 _FROZEN_PREFIX = "target_encoder."
 
@@ -87,7 +87,7 @@ class JOPATWorldModel(nn.Module):
 
     # --- encoders -----------------------------------------------------------------------------
     def encode_observation(self, pixels_history, state=None, task_index=None) -> torch.Tensor:
-        """``c_t`` from the frame history (uint8 or [0, 1] float), raw state and task index."""
+        """``c_t`` from the uint8 frame history, the raw state and the task index."""
         if state is not None and self.cfg.state_dim > 0:
             state = self.state_norm.normalize(state.float())
         return self.obs_encoder(pixels_history, state, task_index)
@@ -97,6 +97,7 @@ class JOPATWorldModel(nn.Module):
         """Frozen target latents ``[B, F, C, h, w]`` of ``future_pixels [B, F, 3, H, W]``."""
         cfg = self.cfg
         check_shape("future_pixels", future_pixels, (cfg.latent_frames, 3, cfg.image_size, cfg.image_size))
+        check_uint8("future_pixels", future_pixels)
         b = future_pixels.shape[0]
         z = self.target_encoder(future_pixels.flatten(0, 1))
         return z.view(b, cfg.latent_frames, *z.shape[1:])
