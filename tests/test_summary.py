@@ -51,5 +51,8 @@ def test_paper_preset_forward_and_backward_batch_2_on_cpu():
     total = sum(v for k, v in out.items() if k.startswith("loss_"))
     total.backward()
     assert torch.isfinite(total)
-    assert model.dit.blocks[11].adaLN[-1].weight.grad.abs().sum() > 0
-    assert model.obs_encoder.backbone.conv1.weight.grad is not None
+    # Zero-initialised heads: only they get a non-zero gradient on the first step, but the
+    # graph reaches every trainable parameter.
+    assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
+    for head in (model.action_head, model.latent_head.linear, model.track_head.linear, model.visibility_head.linear):
+        assert head.weight.grad.abs().sum() > 0
