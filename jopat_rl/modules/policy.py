@@ -45,6 +45,7 @@ class JOPATActor(TensorDictModuleBase):
         return_predictions: also write ``pred_tracks``, ``pred_visibility``, ``pred_latent``.
         pixels_key, state_key, task_key, action_chunk_key: tensordict keys, to rewire without subclassing.
         generator: optional ``torch.Generator`` for reproducible sampling.
+        fast: sample with the optimised path (``JOPATWorldModel.predict(..., fast=True)``).
     """
 
     def __init__(
@@ -57,9 +58,11 @@ class JOPATActor(TensorDictModuleBase):
         task_key=keys.TASK_INDEX,
         action_chunk_key=keys.ACTION_CHUNK,
         generator: torch.Generator | None = None,
+        fast: bool = False,
     ):
         super().__init__()
         cfg = world_model.cfg
+        self.fast = fast
         self.world_model = world_model
         self.return_predictions = return_predictions
         self.generator = generator
@@ -99,7 +102,7 @@ class JOPATActor(TensorDictModuleBase):
             check_finite(str(self.state_key), state)
         if cfg.task_conditioning != "none":
             task = flat(require(tensordict, self.task_key)).reshape(-1)
-        out = self.world_model.predict(flat(pixels), state, task, generator=self.generator)
+        out = self.world_model.predict(flat(pixels), state, task, generator=self.generator, fast=self.fast)
         unflat = lambda x: x.reshape(*batch_shape, *x.shape[1:])  # noqa: E731
         tensordict.set(self.action_chunk_key, unflat(out["action"]))
         if self.return_predictions:

@@ -137,11 +137,19 @@ class JOPATWorldModel(nn.Module):
         fixed: dict[str, torch.Tensor] | None = None,
         noise: dict[str, torch.Tensor] | None = None,
         generator: torch.Generator | None = None,
+        fast: bool = False,
     ) -> dict[str, torch.Tensor]:
         """DDIM-sample every modality not in ``fixed`` (normalised units), conditioned on ``cond``.
 
         ``fixed={"action": a}`` gives forward dynamics: tracks and latents given actions.
+        ``fast=True`` uses the eager :class:`~jopat_rl.modules.fast_sampling.FastSampler`
+        (inference only: per-chunk constants, no dropout, no autograd); it draws the same noise
+        and agrees with this reference loop within 1e-4 (``tests/test_fast_sampling.py``).
         """
+        if fast:
+            from jopat_rl.modules.fast_sampling import fast_sampler
+
+            return fast_sampler(self).sample(cond, fixed=fixed, noise=noise, generator=generator)
         fixed = dict(fixed or {})
         unknown = set(fixed) - set(self.modalities)
         if unknown:
@@ -163,11 +171,15 @@ class JOPATWorldModel(nn.Module):
         task_index: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
         fixed_action: torch.Tensor | None = None,
+        fast: bool = False,
     ) -> dict[str, torch.Tensor]:
-        """Sample in raw units: actions, tracks in pixels, latents, visibility logits."""
+        """Sample in raw units: actions, tracks in pixels, latents, visibility logits.
+
+        ``fast=True``: the optimised sampling path (see :meth:`sample`); the encoder runs once either way.
+        """
         cond = self.encode_observation(pixels_history, state, task_index)
         fixed = None if fixed_action is None else {"action": self.action_norm.normalize(fixed_action)}
-        out = self.sample(cond, fixed=fixed, generator=generator)
+        out = self.sample(cond, fixed=fixed, generator=generator, fast=fast)
         out["action"] = self.action_norm.denormalize(out["action"])
         if "track" in out:
             out["track"] = self.denormalize_tracks(out["track"])

@@ -1,0 +1,142 @@
+"""The optimised sampling path agrees with the reference paths for the same noise.
+
+Reference paths: ``JOPATWorldModel.sample`` (our DDIMSampler loop) and the UWM-style
+baseline driven through diffusers' ``DDIMScheduler`` (``ReferenceSampler``).
+Tolerance (fp32, CPU): ``atol=1e-4, rtol=1e-5`` on every returned tensor; the observed
+differences are ~1e-5 on values of magnitude ~30 (random weights make the latents grow).
+No timing assertions here: speed lives in benchmarks/bench_sampling.py.
+"""
+
+import pytest
+import torch
+
+from jopat_rl import JOPATConfig
+from jopat_rl.modules import JOPATWorldModel, make_jopat_policy
+from jopat_rl.modules.fast_sampling import FastSampler, ReferenceSampler, fast_sampler
+
+ATOL, RTOL = 1e-4, 1e-5
+
+
+def _model(variant: str, seed: int = 0) -> JOPATWorldModel:
+    torch.manual_seed(seed)
+    model = JOPATWorldModel(JOPATConfig.tiny(variant=variant)).eval()
+    # AdaLN, final layer and heads start at zero (a fresh model predicts zero noise); give them
+    # weights so that every path of the network matters for the comparison.
+    with torch.no_grad():
+        for p in model.parameters():
+            if p.requires_grad and bool((p == 0).all()):
+                p.normal_(0.0, 0.05)
+    model.action_norm.set_stats(-2 * torch.ones(model.cfg.action_dim), 3 * torch.ones(model.cfg.action_dim))
+    return model
+
+
+def _pixels(b: int = 3, seed: int = 1) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 256, (b, 2, 3, 64, 64), dtype=torch.uint8, generator=g)
+
+
+def _assert_same(a: dict, b: dict):
+    assert sorted(a) == sorted(b)
+    for k in a:
+        assert a[k].shape == b[k].shape, k
+        torch.testing.assert_close(a[k], b[k], atol=ATOL, rtol=RTOL, msg=lambda m, k=k: f"{k}: {m}")
+
+
+@pytest.mark.parametrize("variant", ["joint", "action_only", "track_only", "latent_only", "no_visibility"])
+def test_fast_sample_matches_reference_loop(variant):
+    model = _model(variant)
+    with torch.no_grad():
+        cond = model.encode_observation(_pixels())
+        ref = model.sample(cond, generator=torch.Generator().manual_seed(5))
+    fast = FastSampler(model).sample(cond, generator=torch.Generator().manual_seed(5))
+    _assert_same(ref, fast)
+    assert ref["action"].abs().max() <= 1.0  # the clipped action branch is exercised
+    assert ref["action"].std() > 0.1
+
+
+@pytest.mark.parametrize("variant", ["joint", "track_only", "latent_only"])
+def test_forward_dynamics_with_fixed_action_matches(variant):
+    model = _model(variant, seed=2)
+    a = torch.rand(3, 19, model.cfg.action_dim) * 2 - 1
+    with torch.no_grad():
+        cond = model.encode_observation(_pixels())
+        ref = model.sample(cond, fixed={"action": a}, generator=torch.Generator().manual_seed(7))
+    fast = FastSampler(model).sample(cond, fixed={"action": a}, generator=torch.Generator().manual_seed(7))
+    _assert_same(ref, fast)
+    torch.testing.assert_close(fast["action"], a)
+
+
+def test_fixed_track_gives_actions_and_visibility():
+    model = _model("joint", seed=3)
+    tracks = torch.rand(2, 19, 100, 2) * 2 - 1
+    with torch.no_grad():
+        cond = model.encode_observation(_pixels(2))
+        ref = model.sample(cond, fixed={"track": tracks}, generator=torch.Generator().manual_seed(1))
+    fast = FastSampler(model).sample(cond, fixed={"track": tracks}, generator=torch.Generator().manual_seed(1))
+    _assert_same(ref, fast)
+
+
+def test_predict_matches_uwm_style_diffusers_baseline_and_model_predict():
+    model = _model("joint", seed=4)
+    px = _pixels(2)
+    base = ReferenceSampler(model).predict(px, generator=torch.Generator().manual_seed(3))
+    ref = model.predict(px, generator=torch.Generator().manual_seed(3))
+    fast = model.predict(px, generator=torch.Generator().manual_seed(3), fast=True)
+    _assert_same(ref, base)
+    # raw units: tracks in pixels (x32) and actions in [-2, 3]
+    for k in fast:
+        scale = 32.0 if k == "track" else 2.5 if k == "action" else 1.0
+        torch.testing.assert_close(fast[k], ref[k], atol=ATOL * scale, rtol=RTOL)
+        torch.testing.assert_close(fast[k], base[k], atol=ATOL * scale, rtol=RTOL)
+
+
+def test_explicit_noise_and_errors():
+    model = _model("joint", seed=5)
+    cond = torch.randn(2, model.cfg.hidden_dim)
+    g = torch.Generator().manual_seed(0)
+    noise = {m: torch.randn(s, generator=g) for m, s in model.sample_shapes(2).items()}
+    with torch.no_grad():
+        ref = model.sample(cond, noise={k: v.clone() for k, v in noise.items()})
+    _assert_same(ref, model.sample(cond, noise=noise, fast=True))
+    with pytest.raises(KeyError, match="cannot fix"):
+        FastSampler(_model("action_only")).sample(cond[:, :128], fixed={"track": torch.zeros(2, 19, 100, 2)})
+    with pytest.raises(ValueError, match="compile="):
+        FastSampler(model, compile="everything")
+
+
+def test_sampler_is_cached_outside_the_state_dict_and_never_stale():
+    model = _model("joint", seed=6)
+    keys = set(model.state_dict())
+    s = fast_sampler(model)
+    assert fast_sampler(model) is s and set(model.state_dict()) == keys
+    cond = torch.randn(1, model.cfg.hidden_dim)
+    with torch.no_grad():
+        model.dit.blocks[0].adaLN[-1].weight.mul_(3.0)  # an "optimiser step" after the sampler was built
+        ref = model.sample(cond, generator=torch.Generator().manual_seed(2))
+    _assert_same(ref, s.sample(cond, generator=torch.Generator().manual_seed(2)))
+
+
+def test_fast_policy_gives_the_same_chunk():
+    from tensordict import TensorDict
+
+    model = _model("joint", seed=7)
+    td = lambda: TensorDict(  # noqa: E731
+        {"pixels_history": _pixels(1), "is_init": torch.ones(1, 1, dtype=torch.bool)}, batch_size=[1]
+    )
+    outs = []
+    for fast in (False, True):
+        policy = make_jopat_policy(model, fast=fast, generator=torch.Generator().manual_seed(9))
+        outs.append(policy(td())["action_chunk"])
+    torch.testing.assert_close(outs[0], outs[1], atol=ATOL * 2.5, rtol=RTOL)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scope", ["step", "loop"])
+def test_compiled_path_matches(scope):
+    """torch.compile (inductor, CPU): ~1-2 min of compilation per scope on 2 shared cores."""
+    model = _model("joint", seed=8)
+    with torch.no_grad():
+        cond = model.encode_observation(_pixels(2))
+        ref = model.sample(cond, generator=torch.Generator().manual_seed(4))
+    fast = FastSampler(model, compile=scope).sample(cond, generator=torch.Generator().manual_seed(4))
+    _assert_same(ref, fast)
