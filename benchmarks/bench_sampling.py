@@ -94,8 +94,9 @@ def run_config(preset: str, batch: int, args) -> list[dict]:
     device = args.device
     cfg = getattr(JOPATConfig, preset)(variant=args.variant)
     torch.manual_seed(0)
-    model = JOPATWorldModel(cfg).to(device).eval()
-    flops = chunk_flops(model, batch)
+    model = JOPATWorldModel(cfg).eval()
+    flops = chunk_flops(model, batch)  # counted on the CPU (summary.encoder_flops uses CPU inputs)
+    model = model.to(device)
     g = torch.Generator(device=device).manual_seed(0)
     pixels = torch.randint(
         0, 256, (batch, cfg.obs_history, 3, cfg.image_size, cfg.image_size), dtype=torch.uint8, device=device, generator=g
@@ -187,9 +188,7 @@ def main(argv=None) -> str:
         args.bf16 = args.device == "cuda"
     if args.threads:
         torch.set_num_threads(args.threads)
-    if args.device == "cuda":
-        torch.backends.cuda.matmul.allow_tf32 = True
-        torch.backends.cudnn.allow_tf32 = True
+    # TF32 stays at PyTorch's default (off for matmul): fp32 rows are plain fp32 on every device.
     cmd = "python benchmarks/bench_sampling.py " + " ".join(sys.argv[1:] if argv is None else argv)
     started = datetime.datetime.now().isoformat(timespec="seconds")
     header = [

@@ -69,7 +69,9 @@ def bench_model(preset: str, batch: int, args) -> dict:
     device = args.device
     cfg = getattr(JOPATConfig, preset)()
     torch.manual_seed(0)
-    model = JOPATWorldModel(cfg).to(device).train()
+    model = JOPATWorldModel(cfg)
+    flops = train_flops_per_sample(model) * batch  # counted on the CPU before moving the model
+    model = model.to(device).train()
     loss_fn = JOPATLoss(model)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, betas=cfg.adam_betas)
@@ -102,7 +104,6 @@ def bench_model(preset: str, batch: int, args) -> dict:
         if time.perf_counter() > deadline and r >= 2:
             break
     med = statistics.median(times)
-    flops = train_flops_per_sample(model) * batch
     row = dict(
         preset=preset,
         batch=batch,
@@ -178,9 +179,7 @@ def main(argv=None) -> str:
         args.bf16 = args.device == "cuda"
     if args.threads:
         torch.set_num_threads(args.threads)
-    if args.device == "cuda":
-        torch.backends.cuda.matmul.allow_tf32 = True
-        torch.backends.cudnn.allow_tf32 = True
+    # TF32 stays at PyTorch's default (off for matmul): fp32 rows are plain fp32 on every device.
     default = {"tiny": 64, "paper": 32} if args.device == "cuda" else {"tiny": 16, "paper": 2}
     batches = args.batch or [default[pr] for pr in args.presets]
     if len(batches) == 1:

@@ -40,7 +40,7 @@ part() {  # part NAME TIMEOUT_S CMD...
 
 # Sampling: reference (UWM-style, diffusers, fp32 eager) vs ours (fp32 eager, bf16, bf16 + CUDA graph).
 part sampling 300 "$PY" benchmarks/bench_sampling.py --device cuda --presets tiny paper --batches 1 8 \
-  --repeats 20 --warmup 3 --max-seconds 40 --out "$OUT_DIR/gpu_sampling.md" "${EXTRA[@]}" > /dev/null
+  --repeats 20 --warmup 3 --max-seconds 40 --out "$OUT_DIR/gpu_sampling.md" ${EXTRA[@]+"${EXTRA[@]}"} > /dev/null
 # Training: fwd + bwd + AdamW in bf16 autocast; data path of the mixed replay buffer.
 part training 150 "$PY" benchmarks/bench_training.py --device cuda --presets tiny paper --batch 64 32 \
   --repeats 10 --warmup 3 --max-seconds 40 --out "$OUT_DIR/gpu_training.md" > /dev/null
