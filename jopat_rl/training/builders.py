@@ -1,0 +1,249 @@
+"""``make_*`` builders shared by the recipes (``recipes/*/utils.py`` call these).
+
+Meta-World data without any download: scripted-expert rollouts rendered at the model's
+resolution (:class:`~jopat_rl.data.sources.MetaWorldRolloutSource`), simulator ground-truth
+point tracks cached on disk (:func:`~jopat_rl.tracks.cache.extract_tracks`), and torchrl replay
+buffers over a shared :class:`~jopat_rl.data.buffers.FrameStore`:
+
+* demonstrations of the target task (actions kept);
+* action-free videos of *other* tasks (``action_free=True``: actions dropped, so the samples
+  carry ``is_action_free=True`` and the loss masks the action branch).
+
+Camera convention: the rollout source renders MuJoCo's raw camera image and its ground-truth
+tracks are in that image. The ``corner*`` cameras come out upside-down; the evaluation envs are
+therefore built with ``rotate_180=False`` so that the policy sees exactly the training frames.
+Report images and videos are rotated back for display only.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Sequence
+
+import torch
+from tensordict import TensorDict
+
+from jopat_rl import JOPATConfig
+from jopat_rl import keys as K
+
+__all__ = ["MemoSource", "MetaWorldData", "make_metaworld_source", "make_metaworld_data", "make_model",
+           "make_eval_env_factory", "make_policy", "make_synthetic_sampler", "evaluate_baselines",
+           "held_out_window"]
+
+
+class MemoSource:
+    """Wraps an episode source and keeps each loaded episode's frames/actions in memory, so the
+    track extraction and the sample building roll each simulator episode out only once.
+    (The per-step simulator frames the ground-truth tracker needs are not kept.)"""
+
+    def __init__(self, source):
+        self.source = source
+        self._episodes: dict[int, object] = {}
+
+    def episode_ids(self):
+        return self.source.episode_ids()
+
+    def __len__(self):
+        return len(self.source)
+
+    def default_tracker(self):
+        return self.source.default_tracker()
+
+    def load(self, episode_id: int):
+        from jopat_rl.data.sources import Episode
+
+        if episode_id in self._episodes:
+            return self._episodes[episode_id]
+        ep = self.source.load(episode_id)
+        self._episodes[episode_id] = Episode(ep.episode_id, ep.data, ep.fps, ep.name, track_frames=ep.data[K.PIXELS],
+                                             info=ep.info)
+        return ep
+
+    @property
+    def episodes(self):
+        return self._episodes
+
+
+def make_metaworld_source(task: str, num_episodes: int, steps: int, camera: str, image_size: int, seed: int,
+                          noise: float = 0.0) -> MemoSource:
+    from jopat_rl.data.sources import MetaWorldRolloutSource
+
+    return MemoSource(MetaWorldRolloutSource(task, num_episodes, steps, camera=camera, size=(image_size, image_size),
+                                             seed=seed, noise=noise))
+
+
+@dataclass
+class MetaWorldData:
+    """Replay buffers and bookkeeping of one Meta-World data build."""
+
+    demo: object | None
+    video: object | None
+    demo_actions: torch.Tensor | None  # every recorded demo action [T_total, A], to fit the normaliser
+    store: object
+    info: dict = field(default_factory=dict)
+
+    def sampler(self, kind: str, demo_fraction: float = 1.0, batch_size: int | None = None):
+        """``sample()`` callable: ``"video"`` (pretraining), ``"demo"``, or ``"mixed"`` (finetuning)."""
+        from jopat_rl.data.buffers import mixed_buffer
+
+        if kind == "video":
+            if self.video is None:
+                raise ValueError("no action-free video was built (data.video_tasks is empty)")
+            return self.video.sample
+        if self.demo is None:
+            raise ValueError("no demonstrations were built (data.num_demos = 0)")
+        if kind == "demo" or demo_fraction >= 1.0 or self.video is None:
+            return self.demo.sample
+        rb = mixed_buffer(self.demo, self.video, demo_fraction, batch_size=batch_size or self.demo.batch_size)
+        return rb.sample
+
+
+def _cache_dir(root: Path, task: str, n: int, steps: int, camera: str, size: int, grid: int, seed: int,
+               noise: float) -> Path:
+    return root / f"{task}_n{n}_T{steps}_{camera}_{size}px_g{grid}_seed{seed}_noise{noise:g}"
+
+
+def make_metaworld_data(*, task: str | None, num_demos: int, video_tasks: Sequence[str], videos_per_task: int,
+                        steps: int, camera: str, image_size: int, grid_size: int, work_dir: str | os.PathLike,
+                        batch_size: int, seed: int = 0, noise: float = 0.0, progress: bool = True) -> MetaWorldData:
+    """Roll out, track (ground truth) and buffer demonstrations of ``task`` and action-free videos
+    of ``video_tasks``. Track caches under ``work_dir/tracks`` are reused by later runs."""
+    from jopat_rl.data.buffers import FrameStore, samples_from_source, window_buffer
+    from jopat_rl.data.windows import WindowSpec
+    from jopat_rl.tracks.cache import TrackCache, extract_tracks
+
+    work_dir = Path(work_dir)
+    spec = WindowSpec()
+    groups = []
+    if task and num_demos > 0:
+        groups.append(("demo", task, num_demos, False))
+    groups += [("video", t, videos_per_task, True) for t in video_tasks if videos_per_task > 0]
+    total_frames = sum(g[2] for g in groups) * steps
+    store = FrameStore(max(total_frames, 1), scratch_dir=work_dir / "scratch" / "frames")
+    parts: dict[str, list] = {"demo": [], "video": []}
+    info = {"demo_task": task, "video_tasks": list(video_tasks), "groups": []}
+    demo_actions, successes = [], 0
+    for kind, t, n, action_free in groups:
+        t0 = time.perf_counter()
+        src = make_metaworld_source(t, n, steps, camera, image_size, seed, noise)
+        cache = _cache_dir(work_dir / "tracks", t, n, steps, camera, image_size, grid_size, seed, noise)
+        stats = extract_tracks(src, cache, spec=spec, grid_size=grid_size, progress=progress)
+        samples = samples_from_source(src, TrackCache(cache), store, spec, action_dim=4, action_free=action_free)
+        parts[kind].append(samples)
+        eps = src.episodes
+        ok = sum(bool(e.info.get("success")) for e in eps.values())
+        if kind == "demo":
+            demo_actions += [e.data[K.ACTION] for e in eps.values()]
+            successes += ok
+        info["groups"].append({"kind": kind, "task": t, "episodes": n, "windows": int(samples.batch_size[0]),
+                               "expert_successes": ok, "tracks": stats, "seconds": round(time.perf_counter() - t0, 1)})
+    scratch = work_dir / "scratch"
+
+    def buffer(kind):
+        if not parts[kind]:
+            return None
+        return window_buffer(torch.cat(parts[kind]), store, scratch_dir=scratch / kind, batch_size=batch_size)
+
+    demo, video = buffer("demo"), buffer("video")
+    info["demo_windows"] = sum(int(p.batch_size[0]) for p in parts["demo"])
+    info["video_windows"] = sum(int(p.batch_size[0]) for p in parts["video"])
+    info["frames"] = store.size
+    return MetaWorldData(demo, video, torch.cat(demo_actions) if demo_actions else None, store, info)
+
+
+def make_model(model_cfg: JOPATConfig, init_from: str | os.PathLike | None = None, use_ema: bool = True,
+               demo_actions: torch.Tensor | None = None, seed: int = 0):
+    """A world model, optionally initialised from a checkpoint, with the action normaliser fitted on
+    ``demo_actions`` (the normaliser is a buffer, so it travels with every checkpoint)."""
+    from jopat_rl.modules import JOPATWorldModel
+    from jopat_rl.training.checkpoint import load_world_model
+
+    torch.manual_seed(seed)
+    if init_from:
+        src = load_world_model(init_from, use_ema=use_ema)
+        model = JOPATWorldModel(model_cfg)
+        try:
+            model.load_state_dict(src.state_dict(), strict=True)
+        except RuntimeError as err:
+            a, b = src.cfg.to_dict(), model_cfg.to_dict()
+            diff = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
+            raise ValueError(f"init_from={init_from}: checkpoint model config differs (checkpoint, this run): "
+                             f"{diff}") from err
+    else:
+        model = JOPATWorldModel(model_cfg)
+    if demo_actions is not None:
+        model.action_norm.fit(demo_actions)
+    return model
+
+
+def make_eval_env_factory(model_cfg: JOPATConfig, camera: str, max_steps: int, pixels: bool = True):
+    """``factory(task=..., seed=...)`` for :func:`~jopat_rl.evaluation.evaluate`: the Meta-World env
+    at the model's resolution, unrotated (as the training frames), with the policy transforms."""
+    from torchrl.envs import TransformedEnv
+
+    from jopat_rl.envs.metaworld import MetaWorldEnv
+    from jopat_rl.modules import make_policy_transforms
+
+    def factory(task: str, seed: int):
+        if not pixels:
+            return MetaWorldEnv(task, seed=seed, max_steps=max_steps, pixels=False)
+        env = MetaWorldEnv(task, seed=seed, camera=camera, image_size=model_cfg.image_size, max_steps=max_steps,
+                           rotate_180=False)
+        return TransformedEnv(env, make_policy_transforms(model_cfg))
+
+    return factory
+
+
+def make_policy(model, seed: int = 0, return_predictions: bool = False):
+    from jopat_rl.modules import make_jopat_policy
+
+    return make_jopat_policy(model.eval(), return_predictions=return_predictions,
+                             generator=torch.Generator().manual_seed(seed))
+
+
+def evaluate_baselines(task: str, seeds: Sequence[int], episodes: int, max_steps: int, random_episodes: int | None = None):
+    """The scripted expert and a uniform-random policy on the same held-out seeds (state-only env)."""
+    from jopat_rl.envs.metaworld import make_metaworld_env
+    from jopat_rl.evaluation import evaluate
+    from jopat_rl.experts import make_metaworld_expert
+
+    factory = partial(make_metaworld_env, pixels=False, max_steps=max_steps)
+    expert = evaluate({task: make_metaworld_expert(task)}, factory, episodes=episodes, seeds=seeds,
+                      frames_per_batch=max_steps)
+    rnd = evaluate("random", factory, episodes=random_episodes or episodes, seeds=seeds, tasks=[task],
+                   frames_per_batch=max_steps)
+    return expert[task], rnd[task]
+
+
+def held_out_window(task: str, camera: str, image_size: int, grid_size: int, steps: int, seed: int,
+                    work_dir: str | os.PathLike, anchor: int = 10) -> TensorDict:
+    """One window (with ground-truth tracks and visibility) of a held-out-seed expert episode."""
+    from jopat_rl.data.windows import WindowSpec, build_window_samples
+    from jopat_rl.tracks.cache import TrackCache, extract_tracks
+
+    src = make_metaworld_source(task, 1, steps, camera, image_size, seed)
+    cache = _cache_dir(Path(work_dir) / "tracks", task, 1, steps, camera, image_size, grid_size, seed, 0.0)
+    extract_tracks(src, cache, spec=WindowSpec(), grid_size=grid_size, progress=False)
+    ep = src.load(0)
+    samples = build_window_samples(ep.data, TrackCache(cache).read(0)["windows"], WindowSpec(), action_dim=4)
+    return samples[min(anchor, samples.batch_size[0] - 1)]
+
+
+def make_synthetic_sampler(model_cfg: JOPATConfig, num_samples: int, batch_size: int, seed: int = 0,
+                           action_free: bool = False):
+    """``sample()`` over a fixed synthetic dataset (:func:`~jopat_rl.data.synthetic.make_synthetic_batch`);
+    indices come from torch's global RNG, so they are part of the checkpointed RNG state."""
+    from jopat_rl.data.synthetic import make_synthetic_batch
+
+    data = make_synthetic_batch(model_cfg, num_samples, seed=seed,
+                                action_free=torch.full((num_samples,), action_free) if action_free else None)
+
+    def sample():
+        return data[torch.randint(0, num_samples, (batch_size,))]
+
+    sample.data = data
+    return sample

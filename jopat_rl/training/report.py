@@ -1,0 +1,171 @@
+"""Run-directory artefacts, readable without a notebook: ``metrics.json``, loss curves (PNG),
+the success-rate table (Markdown), predicted-vs-ground-truth tracks with visibility (PNG) and a
+rollout video (mp4)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+import torch
+
+__all__ = ["write_json", "plot_loss_curves", "success_table", "plot_track_overlay", "record_rollout_video",
+           "ablation_table"]
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def write_json(path: str | os.PathLike, data) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1, default=_default))
+    os.replace(tmp, path)
+    return path
+
+
+def _default(o):
+    if isinstance(o, (np.integer, np.floating)):
+        return o.item()
+    if isinstance(o, torch.Tensor):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    return str(o)
+
+
+def _smooth(y: Sequence[float], k: int) -> np.ndarray:
+    y = np.asarray(y, dtype=float)
+    if k <= 1 or len(y) < k:
+        return y
+    c = np.cumsum(np.insert(y, 0, 0.0))
+    out = (c[k:] - c[:-k]) / k
+    return np.concatenate([y[: k - 1], out])
+
+
+def plot_loss_curves(histories: Mapping[str, list[dict]], path: str | os.PathLike, title: str = "JOPAT training") -> Path:
+    """One panel per stage: total loss and each ``loss_*`` term (moving average over 20 steps)."""
+    plt = _plt()
+    stages = [(n, h) for n, h in histories.items() if h]
+    fig, axes = plt.subplots(1, max(1, len(stages)), figsize=(5.5 * max(1, len(stages)), 3.6), squeeze=False)
+    for ax, (name, hist) in zip(axes[0], stages):
+        steps = [r["step"] for r in hist]
+        for key in ("loss", "loss_action", "loss_latent", "loss_track", "loss_visibility"):
+            if key in hist[0]:
+                ax.plot(steps, _smooth([r[key] for r in hist], 20), label=key, lw=1.6 if key == "loss" else 1.0)
+        ax.set_yscale("log")
+        ax.set_xlabel("step")
+        ax.set_title(name)
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
+def success_table(rows: Mapping[str, object]) -> str:
+    """Markdown table of :class:`~jopat_rl.evaluation.TaskResult` rows keyed by policy name."""
+    lines = ["| Policy | Task | SR (%) | 95% Wilson CI (%) | Successes | Mean length |", "|---|---|---:|---:|---:|---:|"]
+    for name, r in rows.items():
+        lo, hi = r.ci95
+        lines.append(f"| {name} | {r.task} | {100 * r.success_rate:.1f} | [{100 * lo:.1f}, {100 * hi:.1f}] | "
+                     f"{r.successes}/{r.episodes} | {r.mean_length:.1f} |")
+    return "\n".join(lines)
+
+
+def ablation_table(results: Mapping[str, Mapping[str, object]], tasks: Sequence[str]) -> str:
+    """Paper Table-3 layout: one row per task, one SR column per variant, then the average."""
+    variants = list(results)
+    lines = ["| Task | " + " | ".join(variants) + " |", "|---|" + "---:|" * len(variants)]
+    for t in tasks:
+        cells = []
+        for v in variants:
+            r = results[v].get(t)
+            cells.append("-" if r is None else f"{100 * r.success_rate:.0f}")
+        lines.append(f"| {t} | " + " | ".join(cells) + " |")
+    avg = []
+    for v in variants:
+        rs = [results[v][t] for t in tasks if t in results[v]]
+        s, n = sum(r.successes for r in rs), sum(r.episodes for r in rs)
+        avg.append(f"**{100 * s / n:.1f}**" if n else "-")
+    lines.append("| **Average SR** | " + " | ".join(avg) + " |")
+    return "\n".join(lines)
+
+
+@torch.no_grad()
+def plot_track_overlay(model, window, path: str | os.PathLike, rotate_180: bool = True, seed: int = 0,
+                       title: str = "held-out frame") -> Path | None:
+    """Predicted tracks (sampled with the model, 10 DDIM steps) over the ground-truth tracks of
+    ``window`` on its reference frame ``o_t``. Ground truth: green, filled where visible, hollow
+    where occluded / out of frame; prediction: orange, filled where the predicted visibility
+    probability > 0.5, hollow otherwise. Returns ``None`` for variants without tracks."""
+    if not model.cfg.has_track:
+        return None
+    plt = _plt()
+    model.eval()
+    frames = window["pixels_history"].unsqueeze(0)
+    out = model.predict(frames, generator=torch.Generator().manual_seed(seed))
+    pred = out["track"][0].numpy()  # [H_p, N, 2] pixels
+    pvis = torch.sigmoid(out["visibility"][0]).numpy() > 0.5 if "visibility" in out else np.ones(pred.shape[:2], bool)
+    gt = window["tracks"].numpy()
+    gvis = window["visibility"].numpy()
+    img = frames[0, -1].permute(1, 2, 0).numpy()
+    S = img.shape[0]
+    if rotate_180:  # display only: the corner cameras render upside-down
+        img = img[::-1, ::-1]
+        pred, gt = (S - 1) - pred, (S - 1) - gt
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4.6))
+    for ax, (name, tr, vis, col) in zip(axes, [("ground truth (sim)", gt, gvis, "tab:green"),
+                                               ("JOPAT prediction", pred, pvis, "tab:orange")]):
+        ax.imshow(img, extent=(-0.5, S - 0.5, S - 0.5, -0.5))
+        for n in range(tr.shape[1]):
+            ax.plot(tr[:, n, 0], tr[:, n, 1], "-", color=col, lw=0.6, alpha=0.7)
+        last = tr[-1]
+        ax.scatter(last[vis[-1], 0], last[vis[-1], 1], s=9, c=col, edgecolors="k", linewidths=0.3,
+                   label="visible (end of horizon)")
+        ax.scatter(last[~vis[-1], 0], last[~vis[-1], 1], s=9, facecolors="none", edgecolors=col, linewidths=0.8,
+                   label="not visible")
+        ax.set_xlim(-0.5, S - 0.5)
+        ax.set_ylim(S - 0.5, -0.5)
+        acc = ""
+        if name.startswith("JOPAT") and "visibility" in out:
+            acc = f", vis. acc. {(pvis == gvis).mean():.2f}"
+            err = np.linalg.norm(pred - gt, axis=-1).mean()
+            acc += f", mean err {err:.1f}px"
+        ax.set_title(name + acc, fontsize=9)
+        ax.legend(fontsize=7, loc="lower left")
+        ax.axis("off")
+    fig.suptitle(f"{title}: {tr.shape[0]}-step tracks of the {tr.shape[1]}-point grid", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def record_rollout_video(policy, env, path: str | os.PathLike, max_steps: int, rotate_180: bool = True,
+                         fps: int = 20) -> dict:
+    """Roll ``policy`` out once in ``env`` and write the frames to ``path`` (mp4 via PyAV)."""
+    from jopat_rl.evaluation import MP4Logger
+
+    td = env.rollout(max_steps, policy, break_when_any_done=True)
+    frames = torch.cat([td["pixels"], td["next", "pixels"][-1:]])
+    if rotate_180:
+        frames = frames.flip(-1, -2)
+    path = Path(path)
+    logger = MP4Logger(path.parent, fps=fps)
+    logger.log_video(path.stem, frames.unsqueeze(0))
+    success = bool(td["next", "success"].any())
+    return {"path": str(path), "steps": int(td.batch_size[0]), "success": success}

@@ -1,0 +1,189 @@
+"""The JOPAT training loop shared by every recipe: AdamW, LR schedule, grad clipping, EMA,
+torchrl logging and ``timeit``, tqdm, periodic atomic checkpoints and exact resume, DDP.
+
+:func:`train` takes a world model and a ``sample_batch()`` callable (e.g. a torchrl replay
+buffer's ``sample``), runs ``cfg.steps`` optimizer steps of :class:`~jopat_rl.objectives.JOPATLoss`
+(the sum of its ``loss_*`` terms) and returns a :class:`TrainResult`. If ``run_dir/checkpoints``
+already holds a checkpoint and ``cfg.resume`` is true, training continues from it: weights,
+EMA, optimizer, LR schedule, RNG states and the loss history are restored, so on the CPU with
+a fixed seed the resumed run produces exactly the losses of an uninterrupted one
+(``tests/test_training_resume.py`` kills a run with ``SIGKILL`` and checks this).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import torch
+from torch import nn
+from torchrl._utils import timeit
+
+from jopat_rl.objectives import JOPATLoss
+from jopat_rl.training.checkpoint import CheckpointManager
+from jopat_rl.training.distributed import DistInfo, LossWrapper, all_reduce_mean, wrap_ddp
+from jopat_rl.training.ema import EMA
+from jopat_rl.training.schedules import SCHEDULES, make_lr_schedule
+from jopat_rl.training.seeding import seed_everything
+
+__all__ = ["TrainConfig", "TrainResult", "train"]
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings of one training stage (paper values in ``docs/recipes.md``)."""
+
+    steps: int = 1000
+    lr: float = 1e-3
+    weight_decay: float = 1e-6
+    betas: tuple[float, float] = (0.9, 0.999)
+    schedule: str = "cosine"  # "constant" (paper pretraining) or "cosine" (paper finetuning)
+    warmup_steps: int = 50
+    min_lr_ratio: float = 0.0
+    grad_clip: float = 1.0  # max global grad norm; 0 disables clipping
+    ema_decay: float = 0.999
+    log_every: int = 10
+    ckpt_every: int = 0  # 0: a checkpoint at the end only
+    keep_last: int = 2
+    seed: int = 0
+    resume: bool = True
+
+    def problems(self):
+        if self.steps < 1:
+            yield f"steps={self.steps} must be >= 1"
+        if not self.lr > 0:
+            yield f"lr={self.lr} must be > 0"
+        if self.weight_decay < 0:
+            yield f"weight_decay={self.weight_decay} must be >= 0"
+        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
+            yield f"betas={self.betas} must be two numbers in [0, 1)"
+        if self.schedule not in SCHEDULES:
+            yield f"schedule={self.schedule!r} must be one of {SCHEDULES}"
+        if self.warmup_steps < 0:
+            yield f"warmup_steps={self.warmup_steps} must be >= 0"
+        if not 0 <= self.ema_decay < 1:
+            yield f"ema_decay={self.ema_decay} must lie in [0, 1)"
+        if self.grad_clip < 0:
+            yield f"grad_clip={self.grad_clip} must be >= 0"
+        if self.log_every < 1 or self.ckpt_every < 0 or self.keep_last < 1:
+            yield f"need log_every >= 1, ckpt_every >= 0, keep_last >= 1 (got {self.log_every}, {self.ckpt_every}, {self.keep_last})"
+
+    def validate(self, where: str = "train") -> TrainConfig:
+        errors = list(self.problems())
+        if errors:
+            raise ValueError(f"invalid {where} settings:\n  - " + "\n  - ".join(errors))
+        return self
+
+    @classmethod
+    def from_mapping(cls, d, where: str = "train") -> TrainConfig:
+        names = set(cls.__dataclass_fields__)
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"{where}: unknown settings {sorted(unknown)}; known: {sorted(names)}")
+        d = dict(d)
+        if "betas" in d:
+            d["betas"] = tuple(d["betas"])
+        return cls(**d).validate(where)
+
+
+@dataclass
+class TrainResult:
+    model: nn.Module
+    ema: EMA
+    history: list[dict] = field(default_factory=list)
+    seconds: float = 0.0
+    resumed_from: int | None = None
+    checkpoint: Path | None = None
+
+    @property
+    def sampling_model(self) -> nn.Module:
+        """The EMA model (what evaluation and sampling should use)."""
+        return self.ema.module
+
+
+def train(model: nn.Module, sample_batch: Callable[[], object], cfg: TrainConfig, run_dir: str | os.PathLike, *,
+          name: str = "train", logger=None, dist_info: DistInfo = DistInfo(), recipe_config: dict | None = None,
+          progress: bool = True, loss_module: nn.Module | None = None) -> TrainResult:
+    """Train ``model`` for ``cfg.steps`` steps on batches from ``sample_batch()`` (see module docstring).
+
+    Checkpoints go to ``run_dir/checkpoints`` (written by rank 0). ``loss_module`` defaults to
+    ``JOPATLoss(model)``.
+    """
+    from tqdm.auto import tqdm
+
+    cfg.validate(name)
+    run_dir = Path(run_dir)
+    seed_everything(cfg.seed + dist_info.rank)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=tuple(cfg.betas))
+    sched = make_lr_schedule(opt, cfg.schedule, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
+    ema = EMA(model, cfg.ema_decay)
+    mgr = CheckpointManager(run_dir / "checkpoints", keep_last=cfg.keep_last)
+    history: list[dict] = []
+    start, resumed = 0, None
+    if cfg.resume and mgr.latest() is not None:
+        payload = mgr.load(model=model, optimizer=opt, lr_schedule=sched, ema=ema)
+        start = resumed = int(payload["step"])
+        history = list(payload["extra"].get("history", []))
+        if dist_info.enabled:  # every rank resumes with its own stream, derived from the step
+            seed_everything(cfg.seed + dist_info.rank + 7919 * start)
+        if dist_info.is_main:
+            print(f"[{name}] resumed from {mgr.latest()} at step {start}")
+    loss_fn = wrap_ddp(LossWrapper(loss_module if loss_module is not None else JOPATLoss(model)), dist_info)
+    model.train()
+
+    def checkpoint(step: int) -> Path | None:
+        if not dist_info.is_main:
+            return None
+        return mgr.save(step, model, opt, sched, ema, recipe_config=recipe_config,
+                        extra={"history": history, "train_config": asdict(cfg), "name": name})
+
+    last_ckpt = None
+    t0 = time.perf_counter()
+    bar = tqdm(range(start, cfg.steps), desc=name, unit="step", disable=not (progress and dist_info.is_main),
+               initial=start, total=cfg.steps, mininterval=2.0)
+    for step in bar:
+        with timeit(f"{name}/sample"):
+            batch = sample_batch()
+        with timeit(f"{name}/forward"):
+            total, terms = loss_fn(batch)
+        if not torch.isfinite(total):
+            raise FloatingPointError(f"[{name}] step {step}: loss is {float(total)}; terms "
+                                     f"{ {k: float(v) for k, v in terms.items()} }")
+        with timeit(f"{name}/backward"):
+            lr = opt.param_groups[0]["lr"]
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip) if cfg.grad_clip > 0 else torch.tensor(0.0)
+            opt.step()
+            sched.step()
+            ema.update(model)
+        row = {"step": step + 1, "loss": float(total), "lr": lr, "grad_norm": float(gnorm)}
+        row.update({k: float(v) for k, v in terms.items()})
+        row = all_reduce_mean(row, dist_info) | {"step": step + 1}
+        history.append(row)
+        if dist_info.is_main and ((step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps):
+            bar.set_postfix(loss=f"{row['loss']:.3f}", lr=f"{row['lr']:.1e}")
+            if logger is not None:
+                for k, v in row.items():
+                    if k != "step" and math.isfinite(v):
+                        logger.log_scalar(f"{name}/{k}", v, step=step + 1)
+                for k, v in timeit.todict(percall=True).items():
+                    logger.log_scalar(f"{name}/time/{k.split('/')[-1]}_s", float(v), step=step + 1)
+        if cfg.ckpt_every and (step + 1) % cfg.ckpt_every == 0 and step + 1 < cfg.steps:
+            last_ckpt = checkpoint(step + 1)
+    seconds = time.perf_counter() - t0
+    if start < cfg.steps or mgr.latest() is None:
+        last_ckpt = checkpoint(cfg.steps)
+    else:
+        last_ckpt = mgr.latest()
+    bar.close()
+    model.eval()
+    if dist_info.is_main:
+        (run_dir / f"{name}_history.json").write_text(json.dumps(history))
+    return TrainResult(model, ema, history, seconds, resumed, last_ckpt)

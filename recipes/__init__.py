@@ -1,0 +1,1 @@
+"""Runnable JOPAT recipes (TorchRL ``sota-implementations`` style): see ``docs/recipes.md``."""

@@ -1,0 +1,104 @@
+"""Config checks shared by the recipes (model overrides, training stages, data, evaluation)."""
+
+from __future__ import annotations
+
+from jopat_rl.config import VARIANTS
+from jopat_rl.envs.metaworld import METAWORLD_CAMERAS
+from jopat_rl.training.loggers import LOGGERS, check_logger_available
+from jopat_rl.training.schedules import SCHEDULES
+
+_TRAIN_KEYS = ("steps", "batch_size", "lr", "weight_decay", "betas", "schedule", "warmup_steps", "min_lr_ratio",
+               "grad_clip", "ema_decay", "log_every", "ckpt_every", "keep_last")
+
+
+def check_common(c) -> None:
+    c.integer("seed", 0)
+    kind = c.choice("logger", LOGGERS)
+    if kind:
+        try:
+            check_logger_available(kind)
+        except ValueError as e:
+            c.add(f"logger: {e}")
+    c.get("run_dir")
+
+
+def check_model(c) -> "JOPATConfig | None":  # noqa: F821
+    from omegaconf import OmegaConf
+
+    from jopat_rl import JOPATConfig
+
+    overrides = c.get("model")
+    if overrides is None:
+        return None
+    overrides = OmegaConf.to_container(overrides, resolve=True)
+    if overrides.get("variant", "joint") not in VARIANTS:
+        c.add(f"model.variant: expected one of {list(VARIANTS)}, got {overrides.get('variant')!r}")
+        return None
+    try:
+        return JOPATConfig.tiny(**overrides)
+    except TypeError as e:
+        c.add(f"model: {e} (model.* are JOPATConfig fields, see jopat_rl/config.py)")
+    except ValueError as e:
+        c.add(f"model: {e}")
+    return None
+
+
+def check_stage(c, name: str) -> None:
+    stage = c.get(name)
+    if stage is None:
+        return
+    unknown = sorted(set(stage) - set(_TRAIN_KEYS) - {"demo_fraction", "init_from", "use_ema"})
+    if unknown:
+        c.add(f"{name}: unknown keys {unknown}; known: {sorted(_TRAIN_KEYS)}")
+    c.integer(f"{name}.steps", 1)
+    c.integer(f"{name}.batch_size", 1)
+    c.number(f"{name}.lr", 0, strict_min=True)
+    c.number(f"{name}.weight_decay", 0)
+    c.choice(f"{name}.schedule", SCHEDULES)
+    c.integer(f"{name}.warmup_steps", 0)
+    c.number(f"{name}.ema_decay", 0, 0.99999)
+    c.number(f"{name}.grad_clip", 0)
+    c.integer(f"{name}.ckpt_every", 0)
+    c.integer(f"{name}.keep_last", 1)
+    betas = c.get(f"{name}.betas")
+    if betas is not None and (len(betas) != 2 or not all(isinstance(b, (int, float)) and 0 <= b < 1 for b in betas)):
+        c.add(f"{name}.betas: expected two numbers in [0, 1), got {list(betas)}")
+
+
+def check_data(c, need_demos: bool = True, need_video: bool = False) -> None:
+    c.metaworld_tasks("data.task")
+    c.metaworld_tasks("data.video_tasks")
+    n = c.integer("data.num_demos", 1 if need_demos else 0)
+    v = c.integer("data.videos_per_task", 1 if need_video else 0)
+    c.integer("data.steps", 21)
+    c.choice("data.camera", METAWORLD_CAMERAS)
+    c.number("data.noise", 0)
+    c.integer("data.seed", 0)
+    c.get("work_dir")
+    if need_video:
+        tasks = c.get("data.video_tasks")
+        if tasks is not None and len(tasks) == 0:
+            c.add("data.video_tasks: pretraining needs at least one action-free video task")
+    del n, v
+
+
+def check_eval(c) -> None:
+    seeds = c.get("eval.seeds")
+    if seeds is not None and (len(seeds) == 0 or not all(isinstance(s, int) and s >= 0 for s in seeds)):
+        c.add(f"eval.seeds: expected a non-empty list of integers >= 0, got {list(seeds)}")
+    c.integer("eval.episodes", 1)
+    c.integer("eval.max_steps", 1)
+    c.integer("eval.baseline_episodes", 1)
+    dseed = c.get("data.seed", None)
+    if seeds is not None and dseed is not None and dseed in list(seeds):
+        c.add(f"eval.seeds: {list(seeds)} contains the training data seed {dseed}; evaluation seeds must be held out")
+
+
+def train_config(stage, seed: int):
+    from omegaconf import OmegaConf
+
+    from jopat_rl.training import TrainConfig
+
+    d = OmegaConf.to_container(stage, resolve=True)
+    d = {k: v for k, v in d.items() if k not in ("batch_size", "demo_fraction", "init_from", "use_ema")}
+    return TrainConfig.from_mapping({**d, "seed": seed})

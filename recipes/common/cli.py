@@ -1,0 +1,37 @@
+"""Command-line glue: repo root on ``sys.path``, ``--smoke`` -> the recipe's ``smoke.yaml``, and a
+clean one-screen error (exit status 2) for a wrong config value or data path."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def bootstrap() -> None:
+    """Make ``python recipes/<name>/main.py`` import this checkout's ``jopat_rl`` and ``recipes``."""
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+
+def translate_argv(argv: list[str] | None = None) -> None:
+    """``--smoke`` selects ``smoke.yaml`` (the small config a test runs in about a minute)."""
+    argv = sys.argv if argv is None else argv
+    if "--smoke" in argv:
+        argv.remove("--smoke")
+        argv.append("--config-name=smoke")
+
+
+def run_or_exit(fn, cfg):
+    """Call ``fn(cfg)``; print config errors as a short message (no traceback) and exit 2."""
+    from jopat_rl.training.recipe_config import RecipeConfigError
+
+    try:
+        return fn(cfg)
+    except RecipeConfigError as err:
+        print(f"\n{err}\n", file=sys.stderr)
+        sys.exit(2)

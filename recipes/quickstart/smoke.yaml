@@ -1,0 +1,30 @@
+# Whole quickstart pipeline in about a minute (tests/test_recipes_quickstart.py): tiny data,
+# a few steps, two evaluation episodes. The numbers it prints mean nothing.
+defaults:
+  - config
+  - _self_
+
+run_dir: runs/quickstart_smoke
+progress: false
+model:
+  depth: 1
+data:
+  num_demos: 2
+  video_tasks: [reach-v3]
+  videos_per_task: 1
+  steps: 30
+pretrain:
+  steps: 3
+  batch_size: 2
+  warmup_steps: 1
+  ckpt_every: 0
+finetune:
+  steps: 3
+  batch_size: 2
+  warmup_steps: 1
+  ckpt_every: 0
+eval:
+  seeds: [100]
+  episodes: 1
+  max_steps: 16
+  baseline_episodes: 1
