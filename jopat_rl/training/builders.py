@@ -247,3 +247,45 @@ def make_synthetic_sampler(model_cfg: JOPATConfig, num_samples: int, batch_size:
 
     sample.data = data
     return sample
+
+
+def make_synthetic_data(model_cfg: JOPATConfig, num_samples: int, batch_size: int, seed: int = 0) -> MetaWorldData:
+    """Synthetic demonstrations and their action-free twins (smoke tests, resume and DDP checks)."""
+    demo = make_synthetic_sampler(model_cfg, num_samples, batch_size, seed=seed)
+    video = make_synthetic_sampler(model_cfg, num_samples, batch_size, seed=seed + 1, action_free=True)
+
+    class _RB:  # the two attributes MetaWorldData.sampler uses
+        def __init__(self, fn):
+            self.sample, self.batch_size = fn, batch_size
+
+    return MetaWorldData(_RB(demo), _RB(video), demo.data["action_chunk"].reshape(-1, model_cfg.action_dim), None,
+                         {"kind": "synthetic", "demo_windows": num_samples, "video_windows": num_samples, "frames": 0})
+
+
+def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch_size: int, action_free: bool,
+                     progress: bool = True) -> MetaWorldData:
+    """Buffers from a folder of videos (``kind="video_folder"``, always action-free) or a local LeRobot v3
+    dataset (``"lerobot"``); tracks from the source's default tracker (Lucas-Kanade), cached under
+    ``work_dir/tracks``. At paper scale, replace LK by CoTracker3 (``jopat_rl.tracks.cotracker``)."""
+    from jopat_rl.data.buffers import FrameStore, samples_from_source, window_buffer
+    from jopat_rl.data.sources import LeRobotSource, VideoFolderSource
+    from jopat_rl.data.windows import WindowSpec
+    from jopat_rl.tracks.cache import TrackCache, extract_tracks
+
+    size = (model_cfg.image_size, model_cfg.image_size)
+    if kind == "video_folder":
+        src, action_free = VideoFolderSource(d["folder"], size=size, fps=d.get("fps")), True
+        name = Path(d["folder"]).name
+    else:
+        src = LeRobotSource(d["repo_id"], d["root"], camera_key=d.get("camera_key"), size=size)
+        name = str(d["repo_id"]).replace("/", "_")
+    cache = Path(work_dir) / "tracks" / f"{kind}_{name}_{size[0]}px_g{model_cfg.track_grid[0]}"
+    extract_tracks(src, cache, spec=WindowSpec(), grid_size=model_cfg.track_grid[0], progress=progress)
+    frames = sum(src.load(e).data.batch_size[0] for e in src.episode_ids())
+    store = FrameStore(frames, scratch_dir=Path(work_dir) / "scratch" / f"{kind}_{name}_frames")
+    samples = samples_from_source(src, TrackCache(cache), store, WindowSpec(), action_dim=model_cfg.action_dim,
+                                  action_free=action_free)
+    rb = window_buffer(samples, store, Path(work_dir) / "scratch" / f"{kind}_{name}_rb", batch_size=batch_size)
+    actions = None if action_free else samples["action_chunk"].reshape(-1, model_cfg.action_dim)
+    info = {"kind": kind, "windows": int(samples.batch_size[0]), "frames": frames}
+    return MetaWorldData(None if action_free else rb, rb if action_free else None, actions, store, info)

@@ -35,14 +35,14 @@ class Checker:
 
         node = self.cfg
         parts = key.split(".")
-        for i, p in enumerate(parts):
+        for p in parts:
+            if OmegaConf.is_dict(node) and p in node.keys() and OmegaConf.is_missing(node, p):
+                self.problems.append(f"{key}: is required (???); pass {key}=...")
+                return None
             if node is None or p not in node:
                 if default is not _MISSING:
                     return default
                 self.problems.append(f"{key}: missing (add it to the config or pass {key}=...)")
-                return None
-            if OmegaConf.is_config(node) and OmegaConf.is_missing(node, p):
-                self.problems.append(f"{key}: is required (???); pass {key}=...")
                 return None
             node = node[p]
         return node

@@ -163,7 +163,7 @@ def train(model: nn.Module, sample_batch: Callable[[], object], cfg: TrainConfig
             opt.step()
             sched.step()
             ema.update(model)
-        row = {"step": step + 1, "loss": float(total), "lr": lr, "grad_norm": float(gnorm)}
+        row = {"step": step + 1, "loss": float(total.detach()), "lr": lr, "grad_norm": float(gnorm)}
         row.update({k: float(v) for k, v in terms.items()})
         row = all_reduce_mean(row, dist_info) | {"step": step + 1}
         history.append(row)

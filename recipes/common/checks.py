@@ -31,11 +31,25 @@ def check_model(c) -> "JOPATConfig | None":  # noqa: F821
     if overrides is None:
         return None
     overrides = OmegaConf.to_container(overrides, resolve=True)
+    preset = overrides.pop("preset", "tiny")
+    if preset not in ("tiny", "paper"):
+        c.add(f"model.preset: expected 'tiny' or 'paper', got {preset!r}")
+        return None
     if overrides.get("variant", "joint") not in VARIANTS:
         c.add(f"model.variant: expected one of {list(VARIANTS)}, got {overrides.get('variant')!r}")
         return None
+    import dataclasses
+
+    fields = {f.name: f for f in dataclasses.fields(JOPATConfig)}
+    for k, v in overrides.items():
+        if k in fields and fields[k].type in ("int", int) and (isinstance(v, bool) or not isinstance(v, int)):
+            c.add(f"model.{k}: expected an integer, got {v!r}")
+            return None
+        if k in ("depth", "hidden_dim", "num_heads", "action_dim", "image_size") and isinstance(v, int) and v < 1:
+            c.add(f"model.{k}: expected an integer >= 1, got {v!r}")
+            return None
     try:
-        return JOPATConfig.tiny(**overrides)
+        return getattr(JOPATConfig, preset)(**overrides)
     except TypeError as e:
         c.add(f"model: {e} (model.* are JOPATConfig fields, see jopat_rl/config.py)")
     except ValueError as e:
@@ -66,6 +80,21 @@ def check_stage(c, name: str) -> None:
 
 
 def check_data(c, need_demos: bool = True, need_video: bool = False) -> None:
+    kind = c.choice("data.kind", ("metaworld", "synthetic", "video_folder", "lerobot")) if "kind" in (c.get("data", {}) or {}) else "metaworld"
+    if kind == "synthetic":
+        c.integer("data.num_samples", 1)
+        c.integer("data.seed", 0)
+        return
+    if kind == "video_folder":
+        c.path("data.folder", "dir", " (a folder of .mp4 videos for action-free pretraining)")
+        c.integer("data.fps", 1)
+        return
+    if kind == "lerobot":
+        c.get("data.repo_id")
+        c.path("data.root", "dir", " (a local LeRobot v3 dataset folder)")
+        return
+    if kind is None:
+        return
     c.metaworld_tasks("data.task")
     c.metaworld_tasks("data.video_tasks")
     n = c.integer("data.num_demos", 1 if need_demos else 0)

@@ -19,7 +19,16 @@ from recipes.common.checks import train_config
 
 
 def make_data(cfg, *, demos: bool = True, videos: bool = True, batch_size: int, progress: bool = True):
+    """Replay buffers for ``data.kind``: ``metaworld`` (default, no download), ``synthetic``,
+    ``video_folder`` (action-free, LK tracks) or ``lerobot`` (demonstrations, LK tracks)."""
     d = cfg.data
+    kind = d.get("kind", "metaworld")
+    if kind == "synthetic":
+        return builders.make_synthetic_data(cfg_model(cfg), int(d.get("num_samples", 64)), batch_size, seed=d.seed)
+    if kind in ("video_folder", "lerobot"):
+        with timeit("data"):
+            return builders.make_folder_data(kind, dict(OmegaConf.to_container(d, resolve=True)), cfg_model(cfg),
+                                             cfg.work_dir, batch_size, action_free=not demos, progress=progress)
     with timeit("data"):
         return builders.make_metaworld_data(
             task=d.task if demos else None, num_demos=d.num_demos if demos else 0,
@@ -29,9 +38,12 @@ def make_data(cfg, *, demos: bool = True, videos: bool = True, batch_size: int, 
 
 
 def cfg_model(cfg, **extra):
+    """``JOPATConfig.<model.preset>(**model)``: ``preset`` is ``tiny`` (default, CPU) or ``paper``."""
     from jopat_rl import JOPATConfig
 
-    return JOPATConfig.tiny(**{**OmegaConf.to_container(cfg.model, resolve=True), **extra})
+    d = {**OmegaConf.to_container(cfg.model, resolve=True), **extra}
+    preset = d.pop("preset", "tiny")
+    return getattr(JOPATConfig, preset)(**d)
 
 
 def pretrain(cfg, data, run_dir: Path, logger=None, dist_info: DistInfo = DistInfo(), model_cfg=None,

@@ -1,0 +1,87 @@
+"""Train and evaluate the JOPAT variants (and/or pretrained vs scratch) under one budget; write the table.
+
+    python recipes/ablate/main.py
+    python recipes/ablate/main.py variants=[joint] arms=[scratch,pretrained] data.num_demos=10
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+from recipes.common.cli import bootstrap, run_or_exit, translate_argv  # noqa: E402
+
+bootstrap()
+import hydra  # noqa: E402
+from torchrl._utils import timeit  # noqa: E402
+
+
+def run(cfg) -> dict:
+    from omegaconf import OmegaConf
+
+    from jopat_rl.training import make_logger
+    from jopat_rl.training.report import ablation_table, plot_loss_curves, success_table, write_json
+    from recipes.ablate import utils
+    from recipes.common import stages
+
+    utils.validate(cfg)
+    t0 = time.perf_counter()
+    timeit.reset()
+    stages.set_threads(cfg)
+    run_dir = utils.make_run_dir(cfg)
+    logger = make_logger(cfg.logger, run_dir, "ablate")
+    data = utils.make_data(cfg)
+    task = cfg.data.task
+    results, rows, histories, notes = {}, {}, {}, {}
+    for variant in cfg.variants:
+        mcfg = stages.cfg_model(cfg, variant=variant)
+        for arm in cfg.arms:
+            name = variant if list(cfg.arms) == ["pretrained"] else f"{variant} ({arm})"
+            vdir = run_dir / f"{variant}_{arm}"
+            init = None
+            if arm == "pretrained" and variant != "action_only":
+                pre = stages.pretrain(cfg, data, vdir / "pretrain", logger=logger, model_cfg=mcfg,
+                                      progress=cfg.progress)
+                init, histories[f"{name} pretrain"] = pre.checkpoint, pre.history
+            elif arm == "pretrained":
+                notes[name] = "no future-state branch: not pretrainable on video; finetuning budget only"
+            ft = stages.finetune(cfg, data, vdir / "finetune", init_from=init, logger=logger, model_cfg=mcfg,
+                                 progress=cfg.progress)
+            histories[f"{name} finetune"] = ft.history
+            r = stages.evaluate_model(cfg, ft.sampling_model)
+            results[name] = {task: r}
+            rows[name] = r
+            print(f"[ablate] {name}: {r.successes}/{r.episodes} successes", flush=True)
+            write_json(run_dir / "partial.json", {k: v.as_dict() for k, v in rows.items()})
+    expert, rnd = stages.baselines(cfg)
+    rows.update({"scripted expert": expert, "random": rnd})
+    table = ablation_table(results, [task])
+    full = success_table(rows)
+    budget = (f"data: {cfg.data.num_demos} demos of {task} + {cfg.data.videos_per_task} action-free videos each of "
+              f"{list(cfg.data.video_tasks)}; pretrain {cfg.pretrain.steps} x {cfg.pretrain.batch_size}, "
+              f"finetune {cfg.finetune.steps} x {cfg.finetune.batch_size}; held-out seeds {list(cfg.eval.seeds)} x "
+              f"{cfg.eval.episodes} episodes, {cfg.eval.max_steps} steps max")
+    text = f"# JOPAT ablation (tiny)\n\n{budget}\n\n## Table 3 layout (SR %)\n\n{table}\n\n## With 95% Wilson intervals\n\n{full}\n"
+    if notes:
+        text += "\nNotes:\n" + "\n".join(f"- {k}: {v}" for k, v in notes.items()) + "\n"
+    (run_dir / "ablation_table.md").write_text(text)
+    plot_loss_curves({k: v for k, v in histories.items() if k.endswith("finetune")}, run_dir / "loss_curves.png",
+                     title="finetuning loss per variant")
+    out = {"results": {k: v.as_dict() for k, v in rows.items()}, "notes": notes, "budget": budget,
+           "wall_time_s": round(time.perf_counter() - t0, 1), "timings_s": timeit.todict(percall=False),
+           "config": OmegaConf.to_container(cfg, resolve=True)}
+    write_json(run_dir / "metrics.json", out)
+    print("\n" + text)
+    return out
+
+
+@hydra.main(config_path=".", config_name="config", version_base=None)
+def main(cfg) -> None:
+    run_or_exit(run, cfg)
+
+
+if __name__ == "__main__":
+    translate_argv()
+    main()

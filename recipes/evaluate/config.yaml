@@ -1,0 +1,31 @@
+# Evaluate a checkpoint with jopat_rl.evaluation.evaluate and write the paper-style table.
+#   python recipes/evaluate/main.py checkpoint=runs/quickstart/finetune/model_ema.pt
+#   python recipes/evaluate/main.py --config-name=libero checkpoint=...     # 50 init states per task (GPU work)
+run_dir: runs/evaluate
+seed: 0
+logger: csv
+num_threads: 1
+checkpoint: ???               # model_ema.pt (JOPATWorldModel.save) or checkpoints/ckpt_*.pt
+use_ema: true
+
+env:
+  kind: metaworld             # metaworld | libero | so101
+  tasks: [button-press-topdown-v3]
+  camera: corner              # metaworld
+  max_steps: 150
+  suites: {}                  # libero: {Spatial: libero_spatial, ...} -> Table 1 row
+
+eval:
+  seeds: [100, 101]
+  episodes: 10                # per seed (libero: per task, walking the 50 init states)
+  num_envs: 1
+  baselines: true             # metaworld: scripted expert + random on the same seeds
+  baseline_episodes: 10
+  video: false
+
+hydra:
+  run:
+    dir: ${run_dir}
+  output_subdir: .hydra
+  job:
+    chdir: false

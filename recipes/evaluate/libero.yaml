@@ -1,0 +1,15 @@
+# LIBERO protocol (GPU work): every task of each suite, 50 episodes walking the 50 fixed init
+# states, suite step limits from jopat_rl.envs.libero.LIBERO_MAX_STEPS; writes the Table-1 row.
+defaults:
+  - config
+  - _self_
+run_dir: runs/evaluate_libero
+env:
+  kind: libero
+  tasks: []                   # empty: all tasks of env.suites
+  max_steps: null
+  suites: {Spatial: libero_spatial, Object: libero_object, Goal: libero_goal, Long: libero_10}
+eval:
+  seeds: [0]
+  episodes: 50
+  baselines: false

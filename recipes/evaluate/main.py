@@ -1,0 +1,63 @@
+"""Evaluate a JOPAT checkpoint on Meta-World, LIBERO (50 init states per task) or SO-101 sim.
+
+    python recipes/evaluate/main.py checkpoint=runs/quickstart/finetune/model_ema.pt
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+from recipes.common.cli import bootstrap, run_or_exit, translate_argv  # noqa: E402
+
+bootstrap()
+import hydra  # noqa: E402
+
+
+def run(cfg) -> dict:
+    from omegaconf import OmegaConf
+
+    from jopat_rl.evaluation import evaluate
+    from jopat_rl.training import builders
+    from jopat_rl.training.report import success_table, write_json
+    from recipes.common import stages
+    from recipes.evaluate import utils
+
+    utils.validate(cfg)
+    stages.set_threads(cfg)
+    run_dir = utils.make_run_dir(cfg)
+    model = utils.make_model(cfg)
+    factory = utils.make_env_factory(cfg, model)
+    task_list = utils.tasks(cfg)
+    policy = builders.make_policy(model, seed=cfg.seed)
+    max_steps = cfg.env.get("max_steps") or 200
+    report = evaluate(policy, factory, episodes=cfg.eval.episodes, seeds=list(cfg.eval.seeds), tasks=task_list,
+                      num_envs=cfg.eval.num_envs, parallel=False, progress=True,
+                      frames_per_batch=int(max_steps),
+                      video_dir=run_dir / "videos" if cfg.eval.video else None)
+    rows = {f"JOPAT {t}": r for t, r in report.results.items()}
+    if cfg.env.kind == "metaworld" and cfg.eval.baselines:
+        for t in task_list:
+            e, r = builders.evaluate_baselines(t, list(cfg.eval.seeds), cfg.eval.baseline_episodes, cfg.env.max_steps)
+            rows[f"scripted expert {t}"], rows[f"random {t}"] = e, r
+    text = "## Per task\n\n" + report.table() + "\n\n## With baselines\n\n" + success_table(rows) + "\n"
+    if cfg.env.kind == "libero":
+        suites = {col: [t for t in task_list if t.startswith(s + ":")] for col, s in cfg.env.suites.items()}
+        text += "\n## Paper Table 1 layout\n\n" + report.suite_table(suites, method="JOPAT") + "\n"
+    (run_dir / "success_table.md").write_text(text)
+    out = {"checkpoint": cfg.checkpoint, "results": {k: v.as_dict() for k, v in rows.items()},
+           "config": OmegaConf.to_container(cfg, resolve=True)}
+    write_json(run_dir / "metrics.json", out)
+    print(text)
+    return out
+
+
+@hydra.main(config_path=".", config_name="config", version_base=None)
+def main(cfg) -> None:
+    run_or_exit(run, cfg)
+
+
+if __name__ == "__main__":
+    translate_argv()
+    main()

@@ -1,0 +1,83 @@
+"""``make_*`` builders and the config check of the evaluation recipe."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from jopat_rl.training.recipe_config import Checker
+from recipes.common import checks
+
+
+def validate(cfg) -> None:
+    c = Checker(cfg, "recipes/evaluate/config.yaml")
+    checks.check_common(c)
+    c.path("checkpoint", "file", " (model_ema.pt from a pretrain/finetune run, or checkpoints/ckpt_*.pt)")
+    kind = c.choice("env.kind", ("metaworld", "libero", "so101"))
+    if kind == "metaworld":
+        c.metaworld_tasks("env.tasks", allow_empty=False)
+        from jopat_rl.envs.metaworld import METAWORLD_CAMERAS
+
+        c.choice("env.camera", METAWORLD_CAMERAS)
+    if kind in ("metaworld", "so101"):
+        c.integer("env.max_steps", 1)
+    if kind == "libero":
+        from jopat_rl.envs.libero import LIBERO_MAX_STEPS
+
+        suites = c.get("env.suites") or {}
+        bad = [s for s in suites.values() if s not in LIBERO_MAX_STEPS]
+        if bad or not suites:
+            c.add(f"env.suites: expected a mapping column -> one of {sorted(LIBERO_MAX_STEPS)}, got {dict(suites)}")
+    seeds = c.get("eval.seeds")
+    if seeds is not None and (not len(seeds) or not all(isinstance(s, int) for s in seeds)):
+        c.add(f"eval.seeds: expected a non-empty list of integers, got {list(seeds)}")
+    c.integer("eval.episodes", 1)
+    c.integer("eval.num_envs", 1)
+    c.raise_if_any()
+
+
+def make_model(cfg):
+    from jopat_rl.training import load_world_model
+
+    return load_world_model(cfg.checkpoint, use_ema=bool(cfg.use_ema))
+
+
+def make_env_factory(cfg, model):
+    from torchrl.envs import InitTracker
+
+    from jopat_rl.training import builders
+
+    kind = cfg.env.kind
+    if kind == "metaworld":
+        return builders.make_eval_env_factory(model.cfg, cfg.env.camera, cfg.env.max_steps)
+    if kind == "libero":
+        from jopat_rl.envs.libero import make_libero_env
+
+        def libero(task, seed):
+            suite, task_id = task.rsplit(":", 1)
+            env = make_libero_env(suite, int(task_id), image_size=model.cfg.image_size)
+            if "is_init" not in env.observation_spec.keys():
+                env.append_transform(InitTracker())
+            return env
+
+        return libero
+    from jopat_rl.envs.so101 import make_so101_env
+
+    def so101(task, seed):
+        return make_so101_env(task, seed=seed, image_size=model.cfg.image_size, frame_history=2,
+                              max_steps=cfg.env.max_steps)
+
+    return so101
+
+
+def tasks(cfg) -> list[str]:
+    if cfg.env.kind != "libero" or cfg.env.tasks:
+        return list(cfg.env.tasks)
+    from jopat_rl.envs.libero import _suite
+
+    return [f"{s}:{i}" for s in cfg.env.suites.values() for i in range(_suite(s).n_tasks)]
+
+
+def make_run_dir(cfg) -> Path:
+    p = Path(cfg.run_dir)
+    p.mkdir(parents=True, exist_ok=True)
+    return p

@@ -1,0 +1,63 @@
+# Finetune on demonstrations with all branches, optionally mixed with action-free video,
+# starting from a pretrained checkpoint (init_from; null trains from scratch).
+#   python recipes/finetune/main.py init_from=runs/pretrain/model_ema.pt
+#   python recipes/finetune/main.py --config-name=paper_libero init_from=... data.root=...   # GPU work
+run_dir: runs/finetune
+work_dir: runs/cache
+seed: 0
+logger: csv
+num_threads: 1
+progress: true
+init_from: null               # runs/pretrain/model_ema.pt or a checkpoints/ckpt_*.pt
+
+model:
+  preset: tiny
+  variant: joint
+
+data:
+  kind: metaworld
+  task: button-press-topdown-v3
+  num_demos: 40
+  video_tasks: []             # e.g. [reach-v3] with finetune.demo_fraction < 1 to mix in video
+  videos_per_task: 0
+  steps: 100
+  camera: corner
+  noise: 0.0
+  seed: 0
+  num_samples: 64
+
+finetune:
+  steps: 1600
+  batch_size: 16
+  demo_fraction: 1.0
+  use_ema: true
+  lr: 1.0e-3
+  weight_decay: 1.0e-6
+  betas: [0.9, 0.999]
+  schedule: cosine
+  warmup_steps: 50
+  min_lr_ratio: 0.05
+  grad_clip: 1.0
+  ema_decay: 0.995
+  log_every: 10
+  ckpt_every: 400
+  keep_last: 2
+
+eval:                         # evaluation after training; episodes: 0 skips it
+  seeds: [100, 101]
+  episodes: 10
+  max_steps: 150
+  baseline_episodes: 10
+  num_envs: 1
+  overlay_anchor: 10
+  video: true
+
+ddp:
+  backend: auto
+
+hydra:
+  run:
+    dir: ${run_dir}
+  output_subdir: .hydra
+  job:
+    chdir: false

@@ -1,0 +1,70 @@
+"""Finetune JOPAT on demonstrations (all branches), from a pretrained checkpoint or from scratch.
+
+    python recipes/finetune/main.py init_from=runs/pretrain/model_ema.pt
+    python recipes/finetune/main.py --smoke
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+from recipes.common.cli import bootstrap, run_or_exit, translate_argv  # noqa: E402
+
+bootstrap()
+import hydra  # noqa: E402
+from torchrl._utils import timeit  # noqa: E402
+
+
+def run(cfg) -> dict:
+    from jopat_rl.training import cleanup_distributed, init_distributed
+    from recipes.common import stages
+    from recipes.finetune import utils
+
+    utils.validate(cfg)
+    timeit.reset()
+    stages.set_threads(cfg)
+    dist_info = init_distributed(cfg.ddp.backend)
+    try:
+        run_dir = utils.make_run_dir(cfg)
+        logger = utils.make_logger(cfg, dist_info)
+        data = utils.make_data(cfg)
+        res = stages.finetune(cfg, data, run_dir, init_from=cfg.init_from, logger=logger, dist_info=dist_info,
+                              progress=cfg.progress and dist_info.is_main)
+        out = {"checkpoint": str(res.checkpoint), "init_from": cfg.init_from, "steps": len(res.history),
+               "final_loss": res.history[-1]["loss"]}
+        if not dist_info.is_main:
+            return out
+        model = res.sampling_model
+        model.save(run_dir / "model_ema.pt")
+        out["model_ema"] = str(run_dir / "model_ema.pt")
+        results = {}
+        if cfg.eval.episodes and data.info.get("kind", "metaworld") == "metaworld":
+            results["JOPAT (tiny, EMA)"] = stages.evaluate_model(cfg, model)
+            expert, rnd = stages.baselines(cfg)
+            results.update({"scripted expert": expert, "random": rnd})
+            metrics = stages.write_report(cfg, run_dir, model, results, {"finetune": res.history},
+                                          extra={"data": data.info, **out}, video=bool(cfg.eval.video))
+            print("\n".join(["", f"finetuned {out['steps']} steps from {cfg.init_from or 'scratch'}:",
+                             *stages.summary_lines(results)]))
+            out["results"] = metrics["results"]
+        else:
+            from jopat_rl.training.report import plot_loss_curves, write_json
+
+            plot_loss_curves({"finetune": res.history}, run_dir / "loss_curves.png")
+            write_json(run_dir / "metrics.json", {**out, "data": data.info})
+            print(f"finetuned {out['steps']} steps; EMA weights in {out['model_ema']}")
+        return out
+    finally:
+        cleanup_distributed()
+
+
+@hydra.main(config_path=".", config_name="config", version_base=None)
+def main(cfg) -> None:
+    run_or_exit(run, cfg)
+
+
+if __name__ == "__main__":
+    translate_argv()
+    main()

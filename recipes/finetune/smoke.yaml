@@ -1,0 +1,21 @@
+defaults:
+  - config
+  - _self_
+run_dir: runs/finetune_smoke
+progress: false
+model:
+  depth: 1
+data:
+  num_demos: 2
+  steps: 30
+finetune:
+  steps: 3
+  batch_size: 2
+  warmup_steps: 1
+  ckpt_every: 0
+eval:
+  seeds: [100]
+  episodes: 1
+  max_steps: 16
+  baseline_episodes: 1
+  video: false

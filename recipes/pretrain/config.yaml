@@ -1,0 +1,51 @@
+# Action-free video pretraining: action branch masked; latent, track and visibility losses only.
+#   python recipes/pretrain/main.py                                     # Meta-World videos, CPU
+#   torchrun --nproc_per_node=2 recipes/pretrain/main.py ddp.backend=gloo   # 2 CPU processes (DDP)
+#   python recipes/pretrain/main.py --config-name=paper_libero90 data.root=/data/libero90   # GPU work
+run_dir: runs/pretrain
+work_dir: runs/cache
+seed: 0
+logger: csv
+num_threads: 1
+progress: true
+
+model:
+  preset: tiny
+  variant: joint
+
+data:
+  kind: metaworld             # metaworld | synthetic | video_folder | lerobot
+  task: null                  # no demonstrations in pretraining
+  num_demos: 0
+  video_tasks: [button-press-topdown-wall-v3, button-press-v3, reach-v3]
+  videos_per_task: 8
+  steps: 100
+  camera: corner
+  noise: 0.0
+  seed: 0
+  num_samples: 64             # data.kind=synthetic only
+
+pretrain:                     # batch_size is per process (global = batch_size x world size)
+  steps: 400
+  batch_size: 16
+  lr: 1.0e-3
+  weight_decay: 1.0e-6
+  betas: [0.9, 0.999]
+  schedule: constant
+  warmup_steps: 50
+  min_lr_ratio: 0.0
+  grad_clip: 1.0
+  ema_decay: 0.999
+  log_every: 10
+  ckpt_every: 200
+  keep_last: 2
+
+ddp:
+  backend: auto               # auto (nccl on GPU, gloo on CPU) | gloo | nccl; used under torchrun
+
+hydra:
+  run:
+    dir: ${run_dir}
+  output_subdir: .hydra
+  job:
+    chdir: false

@@ -1,0 +1,60 @@
+"""Pretrain JOPAT on action-free video (action branch masked): ``run_dir/model_ema.pt`` + checkpoints.
+
+    python recipes/pretrain/main.py [key=value ...]
+    python recipes/pretrain/main.py --smoke
+    torchrun --nproc_per_node=2 recipes/pretrain/main.py --smoke ddp.backend=gloo   # DDP on 2 CPU processes
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+from recipes.common.cli import bootstrap, run_or_exit, translate_argv  # noqa: E402
+
+bootstrap()
+import hydra  # noqa: E402
+from torchrl._utils import timeit  # noqa: E402
+
+
+def run(cfg) -> dict:
+    from jopat_rl.training import cleanup_distributed, init_distributed
+    from recipes.common import stages
+    from recipes.pretrain import utils
+
+    utils.validate(cfg)
+    timeit.reset()
+    stages.set_threads(cfg)
+    dist_info = init_distributed(cfg.ddp.backend)
+    try:
+        run_dir = utils.make_run_dir(cfg)
+        logger = utils.make_logger(cfg, dist_info)
+        data = utils.make_data(cfg)
+        res = stages.pretrain(cfg, data, run_dir, logger=logger, dist_info=dist_info,
+                              progress=cfg.progress and dist_info.is_main)
+        out = {"checkpoint": str(res.checkpoint), "steps": len(res.history),
+               "final_loss": res.history[-1]["loss"], "world_size": dist_info.world_size, "seconds": res.seconds}
+        if dist_info.is_main:
+            res.sampling_model.save(run_dir / "model_ema.pt")
+            out["model_ema"] = str(run_dir / "model_ema.pt")
+            from jopat_rl.training.report import plot_loss_curves, write_json
+
+            plot_loss_curves({"pretrain": res.history}, run_dir / "loss_curves.png", title="JOPAT video pretraining")
+            write_json(run_dir / "metrics.json", {**out, "data": data.info,
+                                                  "timings_s": timeit.todict(percall=False)})
+            print(f"pretrained {out['steps']} steps on {dist_info.world_size} process(es): final loss "
+                  f"{out['final_loss']:.4f}; EMA weights in {out['model_ema']}")
+        return out
+    finally:
+        cleanup_distributed()
+
+
+@hydra.main(config_path=".", config_name="config", version_base=None)
+def main(cfg) -> None:
+    run_or_exit(run, cfg)
+
+
+if __name__ == "__main__":
+    translate_argv()
+    main()

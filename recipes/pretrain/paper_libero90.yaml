@@ -1,0 +1,32 @@
+# Paper-scale pretraining (GPU work, not run on the CPU machine): LIBERO-90 videos as action-free
+# data, 100k steps, global batch 144, constant LR 1e-4 after 1000 warmup steps, AdamW
+# (wd 1e-6, betas 0.9/0.999), the paper preset (224x224, ResNet-18, SDXL VAE latents, 25x25 tracks).
+#   torchrun --nproc_per_node=8 recipes/pretrain/main.py --config-name=paper_libero90 \
+#       data.root=/data/libero_90_lerobot model.latent_encoder_path=/models/sdxl-vae \
+#       model.encoder_weights=/models/resnet18.pth
+# 8 GPUs x batch 18 = 144. Tracks: CoTracker3 offline (python -m jopat_rl.tracks.cache) into work_dir/tracks.
+defaults:
+  - config
+  - _self_
+run_dir: runs/pretrain_libero90
+work_dir: /data/jopat_cache
+model:
+  preset: paper
+  latent_encoder: sdxl_vae
+  latent_encoder_path: ???
+  encoder_weights: null
+data:
+  kind: lerobot
+  repo_id: local/libero_90
+  root: ???
+  camera_key: null
+pretrain:
+  steps: 100000
+  batch_size: 18
+  lr: 1.0e-4
+  schedule: constant
+  warmup_steps: 1000
+  ema_decay: 0.9999
+  log_every: 100
+  ckpt_every: 5000
+  keep_last: 3

@@ -1,0 +1,79 @@
+"""The quickstart pipeline end to end on its --smoke config, then the evaluate recipe on its output."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _cfg(recipe, overrides, name="smoke"):
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / recipe), version_base=None):
+        return compose(config_name=name, overrides=overrides)
+
+
+@pytest.fixture(scope="module")
+def quickstart_run(tmp_path_factory):
+    from recipes.quickstart import main
+
+    tmp = tmp_path_factory.mktemp("qs")
+    cfg = _cfg("quickstart", [f"run_dir={tmp}/run", f"work_dir={tmp}/cache"])
+    metrics = main.run(cfg)
+    return tmp, metrics
+
+
+def test_quickstart_smoke_writes_the_report(quickstart_run, capsys):
+    tmp, metrics = quickstart_run
+    run = tmp / "run"
+    for name in ("metrics.json", "loss_curves.png", "success_table.md", "tracks_heldout.png", "rollout.mp4"):
+        assert (run / name).is_file() and (run / name).stat().st_size > 0, name
+    m = json.loads((run / "metrics.json").read_text())
+    assert set(m["results"]) == {"JOPAT (tiny, EMA)", "scripted expert", "random"}
+    for r in m["results"].values():
+        assert 0.0 <= r["ci95"][0] <= r["success_rate"] <= r["ci95"][1] <= 1.0
+    assert m["train"]["pretrain"]["steps"] == 3 and m["train"]["finetune"]["steps"] == 3
+    assert (run / "pretrain" / "checkpoints" / "ckpt_00000003.pt").is_file()
+    assert (run / "logs" / "quickstart" / "scalars" / "finetune" / "loss.csv").is_file()  # torchrl CSV logger
+    assert "95% Wilson CI" in (run / "success_table.md").read_text()
+    # pretraining saw only action-free samples
+    hist = json.loads((run / "pretrain" / "pretrain_history.json").read_text())
+    assert all(h["action_free_fraction"] == 1.0 for h in hist)
+    ft = json.loads((run / "finetune" / "finetune_history.json").read_text())
+    assert all(h["action_free_fraction"] == 0.0 for h in ft)
+
+
+def test_evaluate_recipe_on_the_quickstart_checkpoint(quickstart_run):
+    from recipes.evaluate import main
+
+    tmp, _ = quickstart_run
+    ckpt = sorted((tmp / "run" / "finetune" / "checkpoints").glob("ckpt_*.pt"))[-1]
+    cfg = _cfg("evaluate", [f"checkpoint={ckpt}", f"run_dir={tmp}/eval", "eval.baselines=false"])
+    out = main.run(cfg)
+    assert "JOPAT button-press-topdown-v3" in out["results"]
+    assert "| Task | SR (%)" in (tmp / "eval" / "success_table.md").read_text()
+
+
+@pytest.mark.slow
+def test_ablate_smoke(tmp_path):
+    from recipes.ablate import main
+
+    cfg = _cfg("ablate", [f"run_dir={tmp_path}/run", f"work_dir={tmp_path}/cache"])
+    out = main.run(cfg)
+    assert {"joint", "action_only", "scripted expert", "random"} <= set(out["results"])
+    assert "Average SR" in (tmp_path / "run" / "ablation_table.md").read_text()
+
+
+@pytest.mark.slow
+def test_pretrain_then_finetune_recipes(tmp_path):
+    from recipes.finetune import main as ft
+    from recipes.pretrain import main as pt
+
+    out = pt.run(_cfg("pretrain", [f"run_dir={tmp_path}/pre", f"work_dir={tmp_path}/cache"]))
+    assert Path(out["model_ema"]).is_file()
+    res = ft.run(_cfg("finetune", [f"run_dir={tmp_path}/ft", f"work_dir={tmp_path}/cache",
+                                   f"init_from={out['model_ema']}"]))
+    assert res["init_from"] == out["model_ema"] and "results" in res
