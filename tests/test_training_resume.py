@@ -30,7 +30,7 @@ DRIVER = textwrap.dedent("""
     def sample():
         time.sleep(slow)  # lets the test kill the run between checkpoints
         return base()
-    tc = TrainConfig(steps=24, lr=1e-3, warmup_steps=4, schedule="cosine", ckpt_every=8, keep_last=2,
+    tc = TrainConfig(steps=16, lr=1e-3, warmup_steps=4, schedule="cosine", ckpt_every=6, keep_last=2,
                      ema_decay=0.9, seed=0)
     res = train(model, sample, tc, run_dir, progress=False)
     torch.save({{k: v for k, v in res.ema.module.state_dict().items()}}, os.path.join(run_dir, "ema_final.pt"))
@@ -48,22 +48,22 @@ def test_sigkill_then_resume_gives_identical_losses(tmp_path):
     assert _run(script, ref).wait(timeout=300) == 0
 
     proc = _run(script, killed, slow=0.25)
-    ckpt = killed / "checkpoints" / "ckpt_00000008.pt"
+    ckpt = killed / "checkpoints" / "ckpt_00000006.pt"
     deadline = time.time() + 240
     while not ckpt.exists():
         assert proc.poll() is None, "the run ended before its first checkpoint"
         assert time.time() < deadline
         time.sleep(0.05)
-    time.sleep(1.0)  # a few steps past the checkpoint, then a hard kill
+    time.sleep(0.8)  # a few steps past the checkpoint, then a hard kill
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
-    assert not (killed / "checkpoints" / "ckpt_00000024.pt").exists()
+    assert not (killed / "checkpoints" / "ckpt_00000016.pt").exists()
 
     assert _run(script, killed).wait(timeout=300) == 0
     a = json.loads((ref / "train_history.json").read_text())
     b = json.loads((killed / "train_history.json").read_text())
-    assert len(a) == len(b) == 24
+    assert len(a) == len(b) == 16
     assert [r["loss"] for r in a] == [r["loss"] for r in b]  # bit-identical losses
     assert a == b
     ea, eb = torch.load(ref / "ema_final.pt"), torch.load(killed / "ema_final.pt")

@@ -18,6 +18,7 @@ Report images and videos are rotated back for display only.
 from __future__ import annotations
 
 import os
+import tempfile
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -123,7 +124,10 @@ def make_metaworld_data(*, task: str | None, num_demos: int, video_tasks: Sequen
         groups.append(("demo", task, num_demos, False))
     groups += [("video", t, videos_per_task, True) for t in video_tasks if videos_per_task > 0]
     total_frames = sum(g[2] for g in groups) * steps
-    store = FrameStore(max(total_frames, 1), scratch_dir=work_dir / "scratch" / "frames")
+    # replay-buffer memmaps are per run (concurrent runs may share work_dir and its track caches)
+    (work_dir / "scratch").mkdir(parents=True, exist_ok=True)
+    scratch = Path(tempfile.mkdtemp(prefix=f"run-{os.getpid()}-", dir=work_dir / "scratch"))
+    store = FrameStore(max(total_frames, 1), scratch_dir=scratch / "frames")
     parts: dict[str, list] = {"demo": [], "video": []}
     info = {"demo_task": task, "video_tasks": list(video_tasks), "groups": []}
     demo_actions, successes = [], 0
@@ -141,8 +145,6 @@ def make_metaworld_data(*, task: str | None, num_demos: int, video_tasks: Sequen
             successes += ok
         info["groups"].append({"kind": kind, "task": t, "episodes": n, "windows": int(samples.batch_size[0]),
                                "expert_successes": ok, "tracks": stats, "seconds": round(time.perf_counter() - t0, 1)})
-    scratch = work_dir / "scratch"
-
     def buffer(kind):
         if not parts[kind]:
             return None
@@ -282,10 +284,12 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
     cache = Path(work_dir) / "tracks" / f"{kind}_{name}_{size[0]}px_g{model_cfg.track_grid[0]}"
     extract_tracks(src, cache, spec=WindowSpec(), grid_size=model_cfg.track_grid[0], progress=progress)
     frames = sum(src.load(e).data.batch_size[0] for e in src.episode_ids())
-    store = FrameStore(frames, scratch_dir=Path(work_dir) / "scratch" / f"{kind}_{name}_frames")
+    (Path(work_dir) / "scratch").mkdir(parents=True, exist_ok=True)
+    scratch = Path(tempfile.mkdtemp(prefix=f"run-{os.getpid()}-", dir=Path(work_dir) / "scratch"))
+    store = FrameStore(frames, scratch_dir=scratch / "frames")
     samples = samples_from_source(src, TrackCache(cache), store, WindowSpec(), action_dim=model_cfg.action_dim,
                                   action_free=action_free)
-    rb = window_buffer(samples, store, Path(work_dir) / "scratch" / f"{kind}_{name}_rb", batch_size=batch_size)
+    rb = window_buffer(samples, store, scratch / "rb", batch_size=batch_size)
     actions = None if action_free else samples["action_chunk"].reshape(-1, model_cfg.action_dim)
     info = {"kind": kind, "windows": int(samples.batch_size[0]), "frames": frames}
     return MetaWorldData(None if action_free else rb, rb if action_free else None, actions, store, info)

@@ -58,6 +58,12 @@ def run(cfg) -> dict:
     expert, rnd = stages.baselines(cfg)
     rows.update({"scripted expert": expert, "random": rnd})
     table = ablation_table(results, [task])
+    table += "\n\nFinal finetuning losses (mean of the last 50 steps):\n\n| Variant | loss | loss_action |\n|---|---:|---:|\n"
+    for k, h in histories.items():
+        if k.endswith("finetune") and h:
+            tail = h[-50:]
+            table += (f"| {k[:-len(' finetune')]} | {sum(r['loss'] for r in tail) / len(tail):.4f} | "
+                      f"{sum(r['loss_action'] for r in tail) / len(tail):.4f} |\n")
     full = success_table(rows)
     budget = (f"data: {cfg.data.num_demos} demos of {task} + {cfg.data.videos_per_task} action-free videos each of "
               f"{list(cfg.data.video_tasks)}; pretrain {cfg.pretrain.steps} x {cfg.pretrain.batch_size}, "
