@@ -1,106 +1,115 @@
-"""DDP on 2 gloo CPU processes (torchrun): gradients are synchronised across ranks and match one
-process that sees the same global batch (the two rank sub-batches, gradient-averaged)."""
+"""DDP on 2 gloo CPU processes: gradients are synchronised across ranks and match one
+process that sees the same global batch (the two rank sub-batches, gradient-averaged). The
+recipe itself under ``torchrun --nproc_per_node=2`` is the slow test at the end."""
 
 import json
 import os
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import pytest
 import torch
 
+# imported here, not in the workers: forked ranks inherit them instead of importing torchrl again
+from jopat_rl import JOPATConfig
+from jopat_rl.data.synthetic import make_synthetic_batch
+from jopat_rl.modules import JOPATWorldModel
+from jopat_rl.objectives import JOPATLoss
+from jopat_rl.training import LossWrapper, cleanup_distributed, init_distributed, wrap_ddp
+
 ROOT = Path(__file__).resolve().parents[1]
 
-COMMON = textwrap.dedent("""
-    import json, os, sys, torch
-    sys.path.insert(0, {root!r})
+WORLD, PER_RANK, STEPS = 2, 3, 3
+
+
+def _setup():
+    torch.manual_seed(0)
+    cfg = JOPATConfig.tiny(depth=1)
+    model = JOPATWorldModel(cfg)
+    batch = make_synthetic_batch(cfg, WORLD * PER_RANK, seed=1)
+    # one sample in three is action-free: the (partly unused) action branch must still sync
+    batch["is_action_free"] = torch.tensor([False, True, False] * WORLD)
+    model.action_norm.fit(batch["action_chunk"])
+    return model, batch, torch.optim.AdamW(model.parameters(), lr=1e-3)
+
+
+def _sub(batch, r):
+    return batch[r * PER_RANK:(r + 1) * PER_RANK]
+
+
+def _flat_grad(model):
+    return torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1)
+                      for p in model.parameters() if p.requires_grad])
+
+
+def _ddp_worker(rank, out_dir, port):
     torch.set_num_threads(1)
-    from jopat_rl import JOPATConfig
-    from jopat_rl.data.synthetic import make_synthetic_batch
-    from jopat_rl.modules import JOPATWorldModel
-    from jopat_rl.objectives import JOPATLoss
-    from jopat_rl.training import LossWrapper
-
-    WORLD, PER_RANK, STEPS = 2, 3, 3
-
-    def setup():
-        torch.manual_seed(0)
-        cfg = JOPATConfig.tiny(depth=1)
-        model = JOPATWorldModel(cfg)
-        batch = make_synthetic_batch(cfg, WORLD * PER_RANK, seed=1)
-        # half of each rank's sub-batch is action-free: the action branch must still sync
-        batch["is_action_free"] = torch.tensor([False, True, False] * WORLD)
-        model.action_norm.fit(batch["action_chunk"])
-        opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-        return model, batch, opt
-
-    def sub(batch, r):
-        return batch[r * PER_RANK:(r + 1) * PER_RANK]
-
-    def flat_grad(model):
-        return torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1)
-                          for p in model.parameters() if p.requires_grad])
-""")
-
-DDP = COMMON + textwrap.dedent("""
-    from jopat_rl.training import init_distributed, wrap_ddp, cleanup_distributed
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(WORLD), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
     info = init_distributed("gloo")
     assert info.world_size == WORLD and info.backend == "gloo"
-    model, batch, opt = setup()
+    model, batch, opt = _setup()
     ddp = wrap_ddp(LossWrapper(JOPATLoss(model)), info)
-    out = {{"loss": [], "grads": []}}
+    out = {"loss": [], "grads": []}
     for step in range(STEPS):
-        torch.manual_seed(1000 * step + info.rank)   # each rank draws its own noise / timesteps
-        total, _ = ddp(sub(batch, info.rank))
+        torch.manual_seed(1000 * step + info.rank)  # each rank draws its own noise / timesteps
+        total, _ = ddp(_sub(batch, info.rank))
         opt.zero_grad()
         total.backward()
-        out["loss"].append(float(total))
-        out["grads"].append(flat_grad(model).tolist())
+        out["loss"].append(float(total.detach()))
+        out["grads"].append(_flat_grad(model).tolist())
         opt.step()
     out["params"] = torch.cat([p.detach().reshape(-1) for p in model.parameters()]).tolist()
-    json.dump(out, open(os.path.join(sys.argv[1], f"rank{{info.rank}}.json"), "w"))
+    with open(os.path.join(out_dir, f"rank{rank}.json"), "w") as f:
+        json.dump(out, f)
     cleanup_distributed()
-""")
 
-SINGLE = COMMON + textwrap.dedent("""
-    model, batch, opt = setup()
+
+def _single_process():
+    model, batch, opt = _setup()
     loss = LossWrapper(JOPATLoss(model))
-    out = {{"grads": [], "local": []}}
+    out = {"grads": [], "local": []}
     for step in range(STEPS):
         opt.zero_grad()
         local = []
-        for r in range(WORLD):                      # one process, the same global batch
+        for r in range(WORLD):  # one process, the same global batch
             torch.manual_seed(1000 * step + r)
-            total, _ = loss(sub(batch, r))
+            total, _ = loss(_sub(batch, r))
             (total / WORLD).backward()
             local.append(total.item())
         out["local"].append(local)
-        out["grads"].append(flat_grad(model).tolist())
+        out["grads"].append(_flat_grad(model).tolist())
         opt.step()
     out["params"] = torch.cat([p.detach().reshape(-1) for p in model.parameters()]).tolist()
-    json.dump(out, open(os.path.join(sys.argv[1], "single.json"), "w"))
-""")
+    return out
+
+
+def _free_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def test_ddp_two_gloo_processes_match_one_process(tmp_path):
-    (tmp_path / "ddp.py").write_text(DDP.format(root=str(ROOT)))
-    (tmp_path / "single.py").write_text(SINGLE.format(root=str(ROOT)))
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=0",
-           "--rdzv-backend=c10d", "--rdzv-endpoint=127.0.0.1:0", str(tmp_path / "ddp.py"), str(tmp_path)]
-    p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
-    assert p.returncode == 0, p.stderr[-3000:]
-    p = subprocess.run([sys.executable, str(tmp_path / "single.py"), str(tmp_path)], cwd=ROOT, env=env,
-                       capture_output=True, text=True, timeout=300)
-    assert p.returncode == 0, p.stderr[-3000:]
+    import torch.multiprocessing as mp
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        # fork: the workers reuse this process's imports (a fresh interpreter per rank costs ~15 s here)
+        mp.start_processes(_ddp_worker, args=(str(tmp_path), _free_port()), nprocs=WORLD, start_method="fork",
+                           join=True)
+        single = _single_process()
+    finally:
+        torch.set_num_threads(threads)
     r0, r1 = (json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1))
-    single = json.loads((tmp_path / "single.json").read_text())
     # the ranks saw different data (different local losses) ...
     assert r0["loss"][0] != r1["loss"][0]
     assert r0["loss"][0] == pytest.approx(single["local"][0][0], abs=1e-5)
-    for step in range(3):
+    for step in range(STEPS):
         g0, g1, gs = (torch.tensor(x["grads"][step]) for x in (r0, r1, single))
         # ... yet hold the same, averaged gradient: synchronised
         assert torch.allclose(g0, g1, atol=1e-7), f"step {step}: rank gradients differ"

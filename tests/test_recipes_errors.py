@@ -96,7 +96,10 @@ def test_cli_prints_the_error_and_exits_2(tmp_path):
     assert "init_from: '/no/such/ckpt.pt' does not exist" in p.stderr
     assert "finetune.steps: expected an integer >= 1, got 0" in p.stderr
     assert "Traceback" not in p.stderr
-    # an unknown key is refused by Hydra itself, naming the key
-    p = subprocess.run([sys.executable, "recipes/finetune/main.py", "finetune.stepz=3"], cwd=ROOT, env=env,
-                       capture_output=True, text=True, timeout=120)
-    assert p.returncode != 0 and "finetune.stepz" in p.stderr
+
+
+def test_unknown_key_is_refused_by_hydra():
+    from hydra.errors import ConfigCompositionException
+
+    with pytest.raises(ConfigCompositionException, match="finetune.stepz"):
+        _cfg("finetune", ["finetune.stepz=3"])

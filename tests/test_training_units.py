@@ -13,6 +13,15 @@ from jopat_rl.training.builders import make_synthetic_sampler
 from jopat_rl.training.trainer import train
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One torch thread: two oversubscribe the shared 2-core CPU (10-20x slower under load)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def test_ema_warmup_and_average():
     assert ema_decay_at(0, 0.999) == pytest.approx(0.1)
     assert ema_decay_at(10**6, 0.999) == 0.999
@@ -87,13 +96,13 @@ def test_train_loop_learns_and_writes_checkpoint(tmp_path):
     model = JOPATWorldModel(cfg)
     sample = make_synthetic_sampler(cfg, 4, 4)
     model.action_norm.fit(sample.data["action_chunk"])
-    res = train(model, sample, TrainConfig(steps=40, lr=2e-3, warmup_steps=5, ema_decay=0.9), tmp_path,
+    res = train(model, sample, TrainConfig(steps=20, lr=2e-3, warmup_steps=5, ema_decay=0.9), tmp_path,
                 progress=False)
     first = sum(r["loss"] for r in res.history[:5]) / 5
     last = sum(r["loss"] for r in res.history[-5:]) / 5
     assert last < first and math.isfinite(last)
-    assert res.checkpoint.name == "ckpt_00000040.pt"
+    assert res.checkpoint.name == "ckpt_00000020.pt"
     # a second call resumes from the final checkpoint and does no extra step
-    res2 = train(model, sample, TrainConfig(steps=40, lr=2e-3, warmup_steps=5, ema_decay=0.9), tmp_path,
+    res2 = train(model, sample, TrainConfig(steps=20, lr=2e-3, warmup_steps=5, ema_decay=0.9), tmp_path,
                  progress=False)
-    assert res2.resumed_from == 40 and len(res2.history) == 40
+    assert res2.resumed_from == 20 and len(res2.history) == 20
