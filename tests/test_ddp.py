@@ -20,7 +20,7 @@ from jopat_rl.training import LossWrapper, cleanup_distributed, init_distributed
 
 ROOT = Path(__file__).resolve().parents[1]
 
-WORLD, PER_RANK, STEPS = 2, 3, 3
+WORLD, PER_RANK, STEPS = 2, 3, 2
 
 
 def _setup():

@@ -5,7 +5,6 @@ rollout video (mp4)."""
 from __future__ import annotations
 
 import json
-import math
 import os
 from pathlib import Path
 from typing import Mapping, Sequence

@@ -22,7 +22,7 @@ def check_common(c) -> None:
     c.get("run_dir")
 
 
-def check_model(c) -> "JOPATConfig | None":  # noqa: F821
+def check_model(c):
     from omegaconf import OmegaConf
 
     from jopat_rl import JOPATConfig
@@ -97,8 +97,8 @@ def check_data(c, need_demos: bool = True, need_video: bool = False) -> None:
         return
     c.metaworld_tasks("data.task")
     c.metaworld_tasks("data.video_tasks")
-    n = c.integer("data.num_demos", 1 if need_demos else 0)
-    v = c.integer("data.videos_per_task", 1 if need_video else 0)
+    c.integer("data.num_demos", 1 if need_demos else 0)
+    c.integer("data.videos_per_task", 1 if need_video else 0)
     c.integer("data.steps", 21)
     c.choice("data.camera", METAWORLD_CAMERAS)
     c.number("data.noise", 0)
@@ -108,7 +108,6 @@ def check_data(c, need_demos: bool = True, need_video: bool = False) -> None:
         tasks = c.get("data.video_tasks")
         if tasks is not None and len(tasks) == 0:
             c.add("data.video_tasks: pretraining needs at least one action-free video task")
-    del n, v
 
 
 def check_eval(c) -> None:

@@ -6,7 +6,6 @@ Each stage is a plain function over an OmegaConf config, so ``quickstart`` (all 
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import torch
@@ -101,7 +100,6 @@ def write_report(cfg, run_dir: Path, model, results: dict, histories: dict, extr
                  video: bool = True) -> dict:
     """metrics.json, loss_curves.png, success_table.md, tracks_heldout.png, rollout.mp4."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
     files = {}
     files["loss_curves"] = str(report.plot_loss_curves(histories, run_dir / "loss_curves.png",
                                                        title=f"JOPAT tiny on {cfg.data.task}"))

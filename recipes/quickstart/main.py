@@ -1,6 +1,7 @@
 """JOPAT quickstart: collect -> ground-truth tracks -> pretrain on video -> finetune -> evaluate -> report.
 
-    python recipes/quickstart/main.py                 # default config (about 20 min on 2 CPU cores)
+    python recipes/quickstart/main.py                 # default config (docs/results.md: 35 min measured on
+                                                      # a loaded 2-core CPU, ~16 min at the unloaded step time)
     python recipes/quickstart/main.py --smoke         # whole pipeline in about a minute
     python recipes/quickstart/main.py finetune.steps=3000 eval.episodes=25 run_dir=runs/qs_long
 """
