@@ -254,17 +254,9 @@ class FastSampler:
     # --- public API -------------------------------------------------------------------------------
     def _prepare(self, cond, fixed, noise, generator):
         model = self.model
-        fixed = dict(fixed or {})
-        unknown = set(fixed) - set(model.modalities)
-        if unknown:
-            raise KeyError(f"cannot fix {sorted(unknown)}: this variant has modalities {model.modalities}")
+        fixed = model.check_fixed(fixed)
         if noise is None:
-            shapes = model.sample_shapes(cond.shape[0])
-            noise = {
-                m: torch.randn(s, generator=generator, device=cond.device, dtype=cond.dtype)
-                for m, s in shapes.items()
-                if m not in fixed
-            }
+            noise = model.initial_noise(cond, fixed, generator)
         noise = dict(noise)
         overlap = set(fixed) & set(noise)
         if overlap:
@@ -389,14 +381,9 @@ class ReferenceSampler:
     @torch.no_grad()
     def sample(self, cond, fixed=None, noise=None, generator=None) -> dict[str, torch.Tensor]:
         model = self.model
-        fixed = dict(fixed or {})
+        fixed = model.check_fixed(fixed)
         if noise is None:
-            shapes = model.sample_shapes(cond.shape[0])
-            noise = {
-                m: torch.randn(s, generator=generator, device=cond.device, dtype=cond.dtype)
-                for m, s in shapes.items()
-                if m not in fixed
-            }
+            noise = model.initial_noise(cond, fixed, generator)
         x = dict(noise)
         b = cond.shape[0]
         zeros = torch.zeros(b, dtype=torch.long, device=cond.device)

@@ -85,6 +85,21 @@ class JOPATWorldModel(nn.Module):
             shapes["track"] = (batch, cfg.track_horizon, cfg.num_track_points, 2)
         return shapes
 
+    def check_fixed(self, fixed: dict[str, torch.Tensor] | None) -> dict[str, torch.Tensor]:
+        fixed = dict(fixed or {})
+        unknown = set(fixed) - set(self.modalities)
+        if unknown:
+            raise KeyError(f"cannot fix {sorted(unknown)}: this variant has modalities {self.modalities}")
+        return fixed
+
+    def initial_noise(self, cond: torch.Tensor, fixed=(), generator: torch.Generator | None = None) -> dict:
+        """The Gaussian start of every modality not in ``fixed``, on ``cond``'s device and dtype."""
+        return {
+            m: torch.randn(s, generator=generator, device=cond.device, dtype=cond.dtype)
+            for m, s in self.sample_shapes(cond.shape[0]).items()
+            if m not in fixed
+        }
+
     # --- encoders -----------------------------------------------------------------------------
     def encode_observation(self, pixels_history, state=None, task_index=None) -> torch.Tensor:
         """``c_t`` from the uint8 frame history, the raw state and the task index."""
@@ -151,17 +166,9 @@ class JOPATWorldModel(nn.Module):
             from jopat_rl.modules.fast_sampling import fast_sampler
 
             return fast_sampler(self).sample(cond, fixed=fixed, noise=noise, generator=generator)
-        fixed = dict(fixed or {})
-        unknown = set(fixed) - set(self.modalities)
-        if unknown:
-            raise KeyError(f"cannot fix {sorted(unknown)}: this variant has modalities {self.modalities}")
-        shapes = self.sample_shapes(cond.shape[0])
+        fixed = self.check_fixed(fixed)
         if noise is None:
-            noise = {
-                m: torch.randn(s, generator=generator, device=cond.device, dtype=cond.dtype)
-                for m, s in shapes.items()
-                if m not in fixed
-            }
+            noise = self.initial_noise(cond, fixed, generator)
         return self.sampler.sample(lambda xs, ts: self.denoise(xs, ts, cond), noise=noise, fixed=fixed)
 
     @torch.no_grad()
