@@ -214,14 +214,15 @@ class JOPATWorldModel(nn.Module):
 
     @classmethod
     def load(cls, path: str | os.PathLike, map_location="cpu", **config_overrides) -> JOPATWorldModel:
-        payload = torch.load(path, map_location=map_location, weights_only=False)
+        """Rebuild the model from its saved config; truncated or mismatched files are refused whole."""
+        from jopat_rl.checkpoint_io import load_state_strictly, read_checkpoint
+
+        payload = read_checkpoint(path)
+        if "config" not in payload or "state_dict" not in payload:
+            raise ValueError(f"{path} is not a JOPATWorldModel.save file (keys {sorted(payload)[:6]})")
         cfg = JOPATConfig.from_dict({**payload["config"], **config_overrides})
         model = cls(cfg)
-        missing, unexpected = model.load_state_dict(payload["state_dict"], strict=False)
-        missing = [k for k in missing if not k.startswith(_FROZEN_PREFIX)]
-        if missing or unexpected:
-            raise ValueError(f"checkpoint {path} does not match its config: missing {missing[:5]}, unexpected {unexpected[:5]}")
-        return model
-
+        load_state_strictly(model, payload["state_dict"], f"checkpoint {path}", ignore_prefix=_FROZEN_PREFIX)
+        return model.to(map_location) if map_location not in (None, "cpu") else model
 
 __all__ = ["JOPATWorldModel"]

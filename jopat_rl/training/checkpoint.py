@@ -38,6 +38,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from jopat_rl.checkpoint_io import check_config, load_state_strictly, read_checkpoint
 from jopat_rl.config import JOPATConfig
 from jopat_rl.training.seeding import get_rng_state, set_rng_state
 
@@ -56,10 +57,7 @@ def _model_state(model: nn.Module) -> dict:
 
 
 def _load_model_state(model: nn.Module, state: dict, where: str) -> None:
-    missing, unexpected = _unwrap(model).load_state_dict(state, strict=False)
-    missing = [k for k in missing if not k.startswith(_FROZEN_PREFIX)]
-    if missing or unexpected:
-        raise ValueError(f"{where}: weights do not match the model: missing {missing[:5]}, unexpected {unexpected[:5]}")
+    load_state_strictly(_unwrap(model), state, where, ignore_prefix=_FROZEN_PREFIX)
 
 
 def atomic_torch_save(payload, path: str | os.PathLike) -> Path:
@@ -140,8 +138,11 @@ class CheckpointManager:
         path = Path(path) if path is not None else self.latest()
         if path is None or not path.is_file():
             raise FileNotFoundError(f"no checkpoint to resume from in {self.directory}")
-        payload = torch.load(path, map_location="cpu", weights_only=False)
+        payload = read_checkpoint(path)
         if model is not None:
+            base = _unwrap(model)
+            if hasattr(base, "cfg"):
+                check_config(payload.get("config"), base.cfg.to_dict(), f"checkpoint {path}")
             _load_model_state(model, payload["model"], str(path))
         if ema is not None and payload.get("ema") is not None:
             _load_model_state(ema.module, payload["ema"]["state"], f"{path} (ema)")
@@ -161,9 +162,7 @@ def load_world_model(path: str | os.PathLike, use_ema: bool = True, **config_ove
     from jopat_rl.modules import JOPATWorldModel
 
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
-    payload = torch.load(path, map_location="cpu", weights_only=False)
+    payload = read_checkpoint(path)
     if "state_dict" in payload and "model" not in payload:  # JOPATWorldModel.save format
         return JOPATWorldModel.load(path, **config_overrides)
     cfg = JOPATConfig.from_dict({**payload["config"], **config_overrides})
