@@ -1,7 +1,7 @@
 """JOPAT quickstart: collect -> ground-truth tracks -> pretrain on video -> finetune -> evaluate -> report.
 
-    python recipes/quickstart/main.py                 # default config (docs/results.md: 35 min measured on
-                                                      # a loaded 2-core CPU, ~16 min at the unloaded step time)
+    python recipes/quickstart/main.py                 # default config: 12.3 min from a clean clone on the
+                                                      # 2-core CPU (35 min when it is heavily shared)
     python recipes/quickstart/main.py --smoke         # whole pipeline in about a minute
     python recipes/quickstart/main.py finetune.steps=3000 eval.episodes=25 run_dir=runs/qs_long
 """
