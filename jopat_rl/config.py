@@ -179,6 +179,12 @@ class JOPATConfig:
             raise ValueError("Invalid JOPATConfig:\n  - " + "\n  - ".join(errors))
 
     def _problems(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.type == "int" and (isinstance(v, bool) or not isinstance(v, int)):
+                yield f"{f.name}={v!r} must be an integer"
+            elif f.type == "float" and (isinstance(v, bool) or not isinstance(v, (int, float))):
+                yield f"{f.name}={v!r} must be a number"
         if self.variant not in VARIANTS:
             yield f"variant={self.variant!r} is not one of {VARIANTS}"
         if self.task_conditioning not in TASK_CONDITIONING:

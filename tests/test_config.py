@@ -48,6 +48,8 @@ def test_round_trip_through_dict():
         (dict(task_conditioning="embedding"), r"needs task_names"),
         (dict(num_inference_steps=200), r"num_inference_steps=200"),
         (dict(beta_schedule="linear"), r"only 'squaredcos_cap_v2'"),
+        (dict(depth=0.5), r"depth=0.5 must be an integer"),
+        (dict(learning_rate="fast"), r"learning_rate='fast' must be a number"),
     ],
 )
 def test_validation_explains_each_violation(overrides, message):
