@@ -6,6 +6,7 @@ Each stage is a plain function over an OmegaConf config, so ``quickstart`` (all 
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import torch
@@ -153,3 +154,22 @@ def set_threads(cfg) -> None:
     n = int(cfg.get("num_threads", 0) or 0)
     if n > 0:
         torch.set_num_threads(n)
+
+
+@contextlib.contextmanager
+def training_run(cfg, utils):
+    """The set-up the pretrain and finetune recipes share, as ``(dist_info, run_dir, logger, data)``.
+
+    The config is validated before anything else; the process group is torn down however
+    the run ends.
+    """
+    from jopat_rl.training import cleanup_distributed, init_distributed
+
+    utils.validate(cfg)
+    timeit.reset()
+    set_threads(cfg)
+    dist_info = init_distributed(cfg.ddp.backend)
+    try:
+        yield dist_info, utils.make_run_dir(cfg), utils.make_logger(cfg, dist_info), utils.make_data(cfg)
+    finally:
+        cleanup_distributed()

@@ -14,22 +14,13 @@ from recipes.common.cli import bootstrap, run_or_exit, translate_argv  # noqa: E
 
 bootstrap()
 import hydra  # noqa: E402
-from torchrl._utils import timeit  # noqa: E402
 
 
 def run(cfg) -> dict:
-    from jopat_rl.training import cleanup_distributed, init_distributed
     from recipes.common import stages
     from recipes.finetune import utils
 
-    utils.validate(cfg)
-    timeit.reset()
-    stages.set_threads(cfg)
-    dist_info = init_distributed(cfg.ddp.backend)
-    try:
-        run_dir = utils.make_run_dir(cfg)
-        logger = utils.make_logger(cfg, dist_info)
-        data = utils.make_data(cfg)
+    with stages.training_run(cfg, utils) as (dist_info, run_dir, logger, data):
         res = stages.finetune(cfg, data, run_dir, init_from=cfg.init_from, logger=logger, dist_info=dist_info,
                               progress=cfg.progress and dist_info.is_main)
         out = {"checkpoint": str(res.checkpoint), "init_from": cfg.init_from, "steps": len(res.history),
@@ -56,8 +47,6 @@ def run(cfg) -> dict:
             write_json(run_dir / "metrics.json", {**out, "data": data.info})
             print(f"finetuned {out['steps']} steps; EMA weights in {out['model_ema']}")
         return out
-    finally:
-        cleanup_distributed()
 
 
 @hydra.main(config_path=".", config_name="config", version_base=None)

@@ -19,18 +19,10 @@ from torchrl._utils import timeit  # noqa: E402
 
 
 def run(cfg) -> dict:
-    from jopat_rl.training import cleanup_distributed, init_distributed
     from recipes.common import stages
     from recipes.pretrain import utils
 
-    utils.validate(cfg)
-    timeit.reset()
-    stages.set_threads(cfg)
-    dist_info = init_distributed(cfg.ddp.backend)
-    try:
-        run_dir = utils.make_run_dir(cfg)
-        logger = utils.make_logger(cfg, dist_info)
-        data = utils.make_data(cfg)
+    with stages.training_run(cfg, utils) as (dist_info, run_dir, logger, data):
         res = stages.pretrain(cfg, data, run_dir, logger=logger, dist_info=dist_info,
                               progress=cfg.progress and dist_info.is_main)
         out = {"checkpoint": str(res.checkpoint), "steps": len(res.history),
@@ -46,8 +38,6 @@ def run(cfg) -> dict:
             print(f"pretrained {out['steps']} steps on {dist_info.world_size} process(es): final loss "
                   f"{out['final_loss']:.4f}; EMA weights in {out['model_ema']}")
         return out
-    finally:
-        cleanup_distributed()
 
 
 @hydra.main(config_path=".", config_name="config", version_base=None)
