@@ -12,7 +12,8 @@ machine load hits every variant alike):
 * ``ours``: :class:`~jopat_rl.modules.fast_sampling.FastSampler`, eager, inference mode.
 * ``ours+compile-step`` / ``ours+compile-loop`` (``--compile step loop``): torch.compile; the
   first calls (compilation) are timed separately and excluded from the latency.
-* ``ours+bf16`` (``--bf16``; default on CUDA): bf16 autocast for the network.
+* ``ours+bf16`` (``--bf16``; default on CUDA): bf16 autocast for the network; with
+  ``--compile`` also ``ours+bf16+compile-<scope>``.
 * ``ours+bf16+cudagraph`` (CUDA only, default on CUDA): encoder + loop replayed as a CUDA graph.
 
 FLOPs per chunk come from the analytic count of :func:`jopat_rl.summary.denoise_flops`
@@ -83,6 +84,10 @@ def build_variants(model, device: str, compile_scopes, bf16: bool, cuda_graph: b
         variants[f"ours+compile-{scope}"] = FastSampler(model, compile=scope, sdpa_backends=sdpa)
     if bf16:
         variants["ours+bf16"] = FastSampler(model, autocast_dtype=torch.bfloat16, sdpa_backends=sdpa)
+        for scope in compile_scopes:
+            variants[f"ours+bf16+compile-{scope}"] = FastSampler(
+                model, autocast_dtype=torch.bfloat16, compile=scope, sdpa_backends=sdpa
+            )
     if cuda_graph and device == "cuda":
         variants["ours+bf16+cudagraph"] = FastSampler(
             model, autocast_dtype=torch.bfloat16, cuda_graph=True, sdpa_backends=sdpa

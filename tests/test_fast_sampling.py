@@ -140,3 +140,38 @@ def test_compiled_path_matches(scope):
         ref = model.sample(cond, generator=torch.Generator().manual_seed(4))
     fast = FastSampler(model, compile=scope).sample(cond, generator=torch.Generator().manual_seed(4))
     _assert_same(ref, fast)
+
+
+# bf16 autocast is a separate, looser contract: same noise, same schedule, the network in bf16
+# (8-bit mantissa), the DDIM update in fp32. Stated tolerance, in normalised units (actions and
+# tracks in [-1, 1] after clipping): mean |diff| <= 0.02 and max |diff| <= 0.25 per modality.
+BF16_MEAN, BF16_MAX = 0.02, 0.25
+
+
+def test_bf16_sampler_stays_within_its_stated_tolerance_of_fp32():
+    model = _model("joint", seed=6)
+    with torch.no_grad():
+        cond = model.encode_observation(_pixels())
+        ref = model.sample(cond, generator=torch.Generator().manual_seed(9))
+    low = FastSampler(model, autocast_dtype=torch.bfloat16).sample(cond, generator=torch.Generator().manual_seed(9))
+    for k in ("action", "track"):
+        d = (low[k].float() - ref[k]).abs()
+        assert d.mean() <= BF16_MEAN and d.max() <= BF16_MAX, (k, float(d.mean()), float(d.max()))
+        assert d.max() > 0  # it really ran in bf16
+    agree = ((low["visibility"] > 0) == (ref["visibility"] > 0)).float().mean()
+    assert agree >= 0.95, float(agree)
+
+
+def test_bf16_weights_are_cast_from_the_live_parameters_at_every_chunk():
+    model = _model("joint", seed=7)
+    fast = FastSampler(model, autocast_dtype=torch.bfloat16)
+    with torch.no_grad():
+        cond = model.encode_observation(_pixels(2))
+    before = fast.sample(cond, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        for blk in model.dit.blocks:
+            blk.mlp[2].weight.mul_(3.0)  # an optimiser step / load_state_dict between chunks
+    after = fast.sample(cond, generator=torch.Generator().manual_seed(0))
+    fresh = FastSampler(model, autocast_dtype=torch.bfloat16).sample(cond, generator=torch.Generator().manual_seed(0))
+    assert not torch.equal(before["action"], after["action"])
+    torch.testing.assert_close(after["action"], fresh["action"], atol=0, rtol=0)

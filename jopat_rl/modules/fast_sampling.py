@@ -29,6 +29,7 @@ Standard tools, each optional and measured in ``benchmarks/bench_sampling.py``:
 * ``sdpa_backends``: restrict ``scaled_dot_product_attention`` to the given backends
   (``torch.nn.attention.SDPBackend`` names, e.g. ``("FLASH_ATTENTION",)``);
 * ``autocast_dtype=torch.bfloat16``: the network runs under autocast, the DDIM update stays fp32;
+  the transformer blocks' weights are cast once per chunk instead of at every step;
 * ``cuda_graph=True`` (CUDA only): the encoder and the whole sampling loop are captured in one
   CUDA graph per (batch size, fixed modalities) and replayed.
 
@@ -173,7 +174,23 @@ class FastSampler:
         if self.cfg.num_registers:
             sl = dit.slices["register"]
             registers = (dit.registers[0] + dit.modality_embed["register"][0] + pos[sl]).expand(b, -1, -1)
-        return {"mods": mods, "fin": fin, "tok_const": tok_const, "registers": registers}
+        return {"mods": mods, "fin": fin, "tok_const": tok_const, "registers": registers,
+                "weights": self._block_weights()}
+
+    def _block_weights(self) -> list[tuple[torch.Tensor, ...]]:
+        """Per block ``(qkv W, b, proj W, b, fc1 W, b, fc2 W, b)``, cast once per chunk.
+
+        Under autocast, ``F.linear`` would cast each fp32 weight at every call, i.e. at every
+        denoising step (on the CPU it does not reuse its cast cache in inference mode); casting
+        here reads the live parameters once per chunk, so the sampler still never goes stale.
+        """
+        dt = self.autocast_dtype
+        out = []
+        for blk in self.model.dit.blocks:
+            ts = (blk.qkv.weight, blk.qkv.bias, blk.proj.weight, blk.proj.bias,
+                  blk.mlp[0].weight, blk.mlp[0].bias, blk.mlp[2].weight, blk.mlp[2].bias)
+            out.append(tuple(t.to(dt) for t in ts) if dt is not None and ts[0].is_floating_point() else ts)
+        return out
 
     # --- tokenisers and the network -------------------------------------------------------------
     def _tokenize(self, m: str, x: torch.Tensor, const: torch.Tensor) -> torch.Tensor:
@@ -190,19 +207,19 @@ class FastSampler:
             tok = F.linear(patchify_3d(g, cfg.track_patch), conv.weight.flatten(1), conv.bias)
         return tok + const
 
-    def _block(self, blk, x: torch.Tensor, mod: torch.Tensor) -> torch.Tensor:
+    def _block(self, blk, w: tuple, x: torch.Tensor, mod: torch.Tensor) -> torch.Tensor:
         b, n, d = x.shape
         heads = blk.num_heads
         h = torch.addcmul(mod[0], F.layer_norm(x, (d,), eps=1e-6), mod[1])
-        q, k, v = F.linear(h, blk.qkv.weight, blk.qkv.bias).view(b, n, 3, heads, d // heads).permute(2, 0, 3, 1, 4)
+        q, k, v = F.linear(h, w[0], w[1]).view(b, n, 3, heads, d // heads).permute(2, 0, 3, 1, 4)
         a = F.scaled_dot_product_attention(q, k, v)
-        x = torch.addcmul(x, mod[2], F.linear(a.transpose(1, 2).reshape(b, n, d), blk.proj.weight, blk.proj.bias))
+        x = torch.addcmul(x, mod[2], F.linear(a.transpose(1, 2).reshape(b, n, d), w[2], w[3]))
         h = torch.addcmul(mod[3], F.layer_norm(x, (d,), eps=1e-6), mod[4])
-        fc1, fc2 = blk.mlp[0], blk.mlp[2]
-        h = F.linear(F.gelu(F.linear(h, fc1.weight, fc1.bias), approximate="tanh"), fc2.weight, fc2.bias)
+        h = F.linear(F.gelu(F.linear(h, w[4], w[5]), approximate="tanh"), w[6], w[7])
         return torch.addcmul(x, mod[5], h)
 
-    def _denoise_step(self, x: dict, fixed_tokens: dict, tok_const: dict, registers, mods: list, fin, last: bool) -> dict:
+    def _denoise_step(self, x: dict, fixed_tokens: dict, tok_const: dict, registers, weights: list, mods: list, fin,
+                      last: bool) -> dict:
         """Noise predictions of the sampled modalities for one step (+ visibility if ``last``).
 
         ``mods[j]`` and ``fin`` are this step's modulations; passing tensors (not the step index)
@@ -215,8 +232,8 @@ class FastSampler:
         if registers is not None:
             parts.append(registers)
         h = torch.cat(parts, dim=1)
-        for blk, mod in zip(dit.blocks, mods):
-            h = self._block(blk, h, mod)
+        for blk, w, mod in zip(dit.blocks, weights, mods):
+            h = self._block(blk, w, h, mod)
         h = torch.addcmul(fin[0], F.layer_norm(h, (h.shape[-1],), eps=1e-6), fin[1])
         out = {}
         heads = {"action": "action_head", "latent": "latent_head", "track": "track_head"}
@@ -245,7 +262,8 @@ class FastSampler:
         for i in range(self.num_steps):
             last = i == self.num_steps - 1
             mods = [m6[i] for m6 in const["mods"]]
-            out = self._step_fn(x, fixed_tokens, const["tok_const"], const["registers"], mods, const["fin"][i], last)
+            out = self._step_fn(x, fixed_tokens, const["tok_const"], const["registers"], const["weights"], mods,
+                                const["fin"][i], last)
             x = {m: self._ddim(m, v, out[m], i) for m, v in x.items()}
             if last and "visibility" in out:
                 extra["visibility"] = out["visibility"].float()
