@@ -1,5 +1,6 @@
 """EMA, LR schedules, atomic rotating checkpoints and the checkpoint contents."""
 
+import json
 import math
 
 import pytest
@@ -106,3 +107,20 @@ def test_train_loop_learns_and_writes_checkpoint(tmp_path):
     res2 = train(model, sample, TrainConfig(steps=20, lr=2e-3, warmup_steps=5, ema_decay=0.9), tmp_path,
                  progress=False)
     assert res2.resumed_from == 20 and len(res2.history) == 20
+
+
+def test_loss_history_reads_as_rows_and_round_trips_old_and_new_checkpoint_formats():
+    from jopat_rl.training.history import LossHistory
+
+    rows = [{"step": 1, "loss": 3.0}, {"step": 2, "loss": 2.0, "loss_track": 0.5}, {"step": 3, "loss": 1.0}]
+    h = LossHistory(rows)
+    assert len(h) == 3 and h[0] == {"step": 1, "loss": 3.0} and isinstance(h[0]["step"], int)
+    assert h[1] == rows[1] and h[-1]["loss"] == 1.0 and math.isnan(h[-1]["loss_track"])
+    assert [r["step"] for r in h[1:]] == [2, 3] and [r["loss"] for r in h] == [3.0, 2.0, 1.0]
+    with pytest.raises(IndexError):
+        h[3]
+    # the checkpoint format (compared as JSON: NaN != NaN)
+    assert json.dumps(LossHistory.from_state(h.state()).to_list()) == json.dumps(h.to_list())
+    assert LossHistory.from_state(rows[:2]).to_list() == rows[:2]  # older checkpoints: a list of dicts
+    big = LossHistory({"step": i, "loss": 1.0, "lr": 0.1, "grad_norm": 1.0} for i in range(10_000))
+    assert sum(c.buffer_info()[1] * c.itemsize for c in big._cols.values()) == 10_000 * 4 * 8

@@ -28,6 +28,7 @@ from jopat_rl.objectives import JOPATLoss
 from jopat_rl.training.checkpoint import CheckpointManager
 from jopat_rl.training.distributed import DistInfo, LossWrapper, all_reduce_mean, wrap_ddp
 from jopat_rl.training.ema import EMA
+from jopat_rl.training.history import LossHistory
 from jopat_rl.training.schedules import SCHEDULES, make_lr_schedule
 from jopat_rl.training.seeding import seed_everything
 
@@ -95,7 +96,7 @@ class TrainConfig:
 class TrainResult:
     model: nn.Module
     ema: EMA
-    history: list[dict] = field(default_factory=list)
+    history: LossHistory = field(default_factory=LossHistory)  # a sequence of per-step dicts
     seconds: float = 0.0
     resumed_from: int | None = None
     checkpoint: Path | None = None
@@ -124,12 +125,12 @@ def train(model: nn.Module, sample_batch: Callable[[], object], cfg: TrainConfig
     sched = make_lr_schedule(opt, cfg.schedule, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
     ema = EMA(model, cfg.ema_decay)
     mgr = CheckpointManager(run_dir / "checkpoints", keep_last=cfg.keep_last)
-    history: list[dict] = []
+    history = LossHistory()
     start, resumed = 0, None
     if cfg.resume and mgr.latest() is not None:
         payload = mgr.load(model=model, optimizer=opt, lr_schedule=sched, ema=ema)
         start = resumed = int(payload["step"])
-        history = list(payload["extra"].get("history", []))
+        history = LossHistory.from_state(payload["extra"].get("history", []))
         if dist_info.enabled:  # every rank resumes with its own stream, derived from the step
             seed_everything(cfg.seed + dist_info.rank + 7919 * start)
         if dist_info.is_main:
@@ -141,7 +142,7 @@ def train(model: nn.Module, sample_batch: Callable[[], object], cfg: TrainConfig
         if not dist_info.is_main:
             return None
         return mgr.save(step, model, opt, sched, ema, recipe_config=recipe_config,
-                        extra={"history": history, "train_config": asdict(cfg), "name": name})
+                        extra={"history": history.state(), "train_config": asdict(cfg), "name": name})
 
     last_ckpt = None
     t0 = time.perf_counter()
@@ -185,5 +186,5 @@ def train(model: nn.Module, sample_batch: Callable[[], object], cfg: TrainConfig
     bar.close()
     model.eval()
     if dist_info.is_main:
-        (run_dir / f"{name}_history.json").write_text(json.dumps(history))
+        (run_dir / f"{name}_history.json").write_text(json.dumps(history.to_list()))
     return TrainResult(model, ema, history, seconds, resumed, last_ckpt)
