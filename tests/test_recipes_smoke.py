@@ -67,6 +67,25 @@ def test_evaluate_recipe_on_the_quickstart_checkpoint(quickstart_run):
     assert "| Task | SR (%)" in (tmp / "eval" / "success_table.md").read_text()
 
 
+def test_ood_eval_recipe_on_the_quickstart_training_checkpoint(quickstart_run):
+    from recipes.ood_eval import main
+
+    tmp, _ = quickstart_run
+    ckpt = sorted((tmp / "run" / "finetune" / "checkpoints").glob("ckpt_*.pt"))[-1]
+    out = tmp / "ood"
+    results = main.main(["--out", str(out), "--tasks", "button-press-topdown-v3", "--episodes", "1",
+                         "--max-steps", "16", "--variants", "clean", "occluder", "camera_jitter",
+                         "--policies", f"jopat={ckpt}", "expert=expert"])
+    assert set(results) == {"jopat", "expert"}
+    for policy in results.values():
+        assert set(policy) == {"clean", "occluder", "camera_jitter"}
+        for cell in policy.values():
+            assert cell["button-press-topdown-v3"]["episodes"] == 1
+    table = (out / "table.md").read_text()
+    assert "| Task | clean | occluder | camera_jitter |" in table and "| Avg. |" in table
+    assert "### Variant `occluder`" in table and "| Task | jopat | expert |" in table
+
+
 @pytest.mark.slow
 def test_ablate_smoke(tmp_path):
     from recipes.ablate import main

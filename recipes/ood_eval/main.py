@@ -12,8 +12,11 @@ one per variant with the policies as columns), ``results.json`` (every episode) 
 resolved ``config.yaml``.
 
 Policies: ``expert`` (Meta-World scripted expert, reads the state), ``random``, or a checkpoint
-path (``JOPATWorldModel.load`` + ``make_jopat_policy``; the env then renders at the
-checkpoint's ``cfg.image_size`` with a ``cfg.obs_history`` frame history).
+path (a ``JOPATWorldModel.save`` file or a training checkpoint, whose EMA weights are used, +
+``make_jopat_policy``; the env then renders at the checkpoint's ``cfg.image_size`` with a
+``cfg.obs_history`` frame history). ``rotate_180`` (config) must match the frames the model was
+trained on: ``false`` for the jopat-rl Meta-World recipes, whose data comes unrotated from
+:class:`~jopat_rl.data.sources.MetaWorldRolloutSource`.
 """
 from __future__ import annotations
 
@@ -45,9 +48,10 @@ def load_policy(spec: str, tasks: list[str]):
         return {t: make_metaworld_expert(t) for t in tasks}, {}
     if not Path(spec).is_file():
         raise FileNotFoundError(f"policy {spec!r}: not 'expert', 'random' or an existing checkpoint file")
-    from jopat_rl.modules import JOPATWorldModel, make_jopat_policy
+    from jopat_rl.modules import make_jopat_policy
+    from jopat_rl.training.checkpoint import load_world_model
 
-    model = JOPATWorldModel.load(spec).eval()
+    model = load_world_model(spec, use_ema=True)  # a training checkpoint (EMA weights) or a model file
     return make_jopat_policy(model), {"image_size": model.cfg.image_size, "frame_history": model.cfg.obs_history}
 
 
@@ -81,7 +85,8 @@ def run(cfg: dict) -> dict:
                                                image_size=cfg.get("image_size", 224))
             else:
                 kw = dict(camera=cfg.get("camera", "corner"), max_steps=cfg.get("max_steps"),
-                          image_size=cfg.get("image_size", 64), pixels=bool(cfg.get("render", True) or env_kwargs))
+                          image_size=cfg.get("image_size", 64), pixels=bool(cfg.get("render", True) or env_kwargs),
+                          rotate_180=cfg.get("rotate_180"))
                 kw.update(env_kwargs)
                 factory = partial(make_metaworld_env, perturbations=parse_perturbations(vspec), **kw)
             report = evaluate(policy, factory, episodes=int(cfg["episodes"]), seeds=cfg.get("seeds", [0]),
@@ -122,6 +127,8 @@ def main(argv=None) -> dict:
     p.add_argument("--episodes", type=int)
     p.add_argument("--seeds", nargs="+", type=int)
     p.add_argument("--max-steps", type=int)
+    p.add_argument("--rotate-180", action=argparse.BooleanOptionalAction, default=None,
+                   help="rotate the corner-camera frames upright (default: the config's rotate_180)")
     p.add_argument("--variants", nargs="+", help="subset of the config's variants, or NAME=SPEC pairs")
     p.add_argument("--policies", nargs="+", help="NAME=SPEC pairs (SPEC: expert, random or a checkpoint path)")
     a = p.parse_args(argv)
@@ -131,6 +138,8 @@ def main(argv=None) -> dict:
             cfg[k] = getattr(a, k)
     if a.max_steps is not None:
         cfg["max_steps"] = a.max_steps
+    if a.rotate_180 is not None:
+        cfg["rotate_180"] = a.rotate_180
     if a.variants:
         cfg["variants"] = {v.split("=", 1)[0]: (v.split("=", 1)[1] if "=" in v else cfg["variants"][v])
                            for v in a.variants}
