@@ -1,0 +1,51 @@
+"""Long runs keep their memory flat (reliability catalogue, docs/reliability.md).
+
+The full 20k-step measurement is ``benchmarks/bench_memory.py`` (a table, not a timed test).
+Here a shorter run of the same loop (real Meta-World collection + ground-truth tracks + bounded
+replay buffer + the real trainer with checkpoints) must not grow its heap, and the trace must
+catch a leak of the size that would break a 20k-step run.
+"""
+import sys
+
+import pytest
+import torch
+
+from benchmarks.bench_memory import long_run
+from jopat_rl.training.memory import MemoryTrace, read_memory, reset_peak
+
+linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/status")
+
+
+@linux_only
+def test_trace_windows_the_peak_and_sees_a_leak():
+    assert reset_peak(), "the kernel refused to reset VmHWM (clear_refs)"
+    trace = MemoryTrace()
+    trace.record(0)
+    spike = torch.ones(64 * 2**18)  # 64 MiB, freed before the next row
+    del spike
+    trace.record(1)
+    trace.record(2)
+    assert trace.rows[1]["peak_mb"] - trace.rows[0]["rss_mb"] > 50  # the spike is in window 1 ...
+    assert trace.rows[2]["peak_mb"] < trace.rows[1]["peak_mb"] - 50  # ... and not in window 2
+    leak = []
+    for step in range(3, 23):
+        leak.append(torch.ones(2**18))  # 1 MiB per step
+        trace.record(step)
+    g = trace.growth(warmup_steps=2, window_steps=3)
+    assert g["peak_growth_mb"] > 10 and g["anon_slope_mb_per_1k"] > 500, g
+
+
+@linux_only
+def test_collection_plus_training_run_keeps_its_heap_flat(tmp_path):
+    torch.set_num_threads(1)
+    trace, counters = long_run(400, tmp_path, batch_size=4, collect_every=10, capacity=200, record_every=20,
+                               ckpt_every=100, progress=False)
+    # the 200-window buffer is full after ~10 episodes (100 steps); 30 more episodes overwrite it
+    assert counters["windows_written"] > 3 * 200 and counters["buffer_windows"] == 200
+    assert len(list((tmp_path / "train" / "checkpoints").iterdir())) >= 1
+    g = trace.growth(warmup_steps=150, window_steps=60)
+    # A 1 MiB-per-step leak gives ~250 MiB here; what remains is allocator noise and the
+    # trainer's loss history (a few hundred bytes per step).
+    assert g["peak_growth_mb"] < 25, (g, trace.rows)
+    assert g["anon_slope_mb_per_1k"] < 40, (g, trace.rows)
+    assert read_memory()["rss_mb"] > 0
