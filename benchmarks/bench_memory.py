@@ -21,6 +21,7 @@ Usage::
 
     PYTHONPATH=. python benchmarks/bench_memory.py                 # 20k steps (about 40 min on 2 idle cores)
     PYTHONPATH=. python benchmarks/bench_memory.py --steps 2000 --warmup-steps 500
+    PYTHONPATH=. python benchmarks/bench_memory.py --trim-every 100   # allocator retention vs live memory
 """
 
 from __future__ import annotations
@@ -41,16 +42,18 @@ from jopat_rl.data.windows import WindowSpec, build_window_samples, compute_wind
 from jopat_rl.tracks.grid import query_grid
 from jopat_rl.training import TrainConfig, train
 from jopat_rl.training.builders import make_model
-from jopat_rl.training.memory import MemoryTrace
+from jopat_rl.training.memory import MemoryTrace, malloc_trim
 
 
 def long_run(steps: int, run_dir: str | Path, *, batch_size: int = 4, collect_every: int = 20, episode_steps: int = 40,
              capacity: int = 2000, record_every: int = 100, ckpt_every: int = 2000, task: str = "reach-v3",
-             seed: int = 0, progress: bool = True, on_step=None) -> tuple[MemoryTrace, dict]:
+             seed: int = 0, progress: bool = True, on_step=None,
+             trim_every: int = 0) -> tuple[MemoryTrace, dict]:
     """Run the loop above for ``steps`` training steps; return the trace and counters.
 
     ``on_step(step, batch)`` is called after every sampled batch (tests use it to inject a leak
-    and check that the trace sees it).
+    and check that the trace sees it). ``trim_every > 0`` calls :func:`malloc_trim` every that
+    many steps, to tell allocator retention from live memory.
     """
     run_dir = Path(run_dir)
     cfg = JOPATConfig.tiny()
@@ -86,6 +89,8 @@ def long_run(steps: int, run_dir: str | Path, *, batch_size: int = 4, collect_ev
         if on_step is not None:
             on_step(step, batch)
         counters["step"] = step + 1
+        if trim_every and counters["step"] % trim_every == 0:
+            malloc_trim()
         if counters["step"] % record_every == 0:
             trace.record(counters["step"])
         return batch
@@ -126,6 +131,8 @@ def main(argv=None) -> str:
     p.add_argument("--collect-every", type=int, default=20, help="one new episode per this many training steps")
     p.add_argument("--capacity", type=int, default=2000, help="replay buffer capacity (windows)")
     p.add_argument("--record-every", type=int, default=100)
+    p.add_argument("--trim-every", type=int, default=0,
+                   help="call glibc malloc_trim(0) every this many steps (0: never); a diagnostic")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--run-dir", default=None, help="default: a temporary folder")
     p.add_argument("--out", default=None, help="also write the markdown table here")
@@ -143,7 +150,7 @@ def main(argv=None) -> str:
     with tempfile.TemporaryDirectory(prefix="bench_memory-") as tmp:
         trace, counters = long_run(args.steps, args.run_dir or tmp, batch_size=args.batch_size,
                                    collect_every=args.collect_every, capacity=args.capacity,
-                                   record_every=args.record_every)
+                                   record_every=args.record_every, trim_every=args.trim_every)
     growth = trace.growth(args.warmup_steps, args.window_steps)
     header.append(f"load average at end: {load_average()}")
     header.append(f"run: {counters['step']} training steps (batch {args.batch_size}), {counters['episodes']} episodes = "

@@ -11,7 +11,9 @@ import pytest
 import torch
 
 from benchmarks.bench_memory import long_run
-from jopat_rl.training.memory import MemoryTrace, read_memory, reset_peak
+import ctypes
+
+from jopat_rl.training.memory import MemoryTrace, malloc_trim, read_memory, reset_peak
 
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/status")
 
@@ -33,6 +35,24 @@ def test_trace_windows_the_peak_and_sees_a_leak():
         trace.record(step)
     g = trace.growth(warmup_steps=2, window_steps=3)
     assert g["peak_growth_mb"] > 10 and g["anon_slope_mb_per_1k"] > 500, g
+
+
+@linux_only
+def test_malloc_trim_returns_freed_heap_that_glibc_kept():
+    libc = ctypes.CDLL(None)
+    libc.malloc.restype = ctypes.c_void_p
+    libc.free.argtypes = [ctypes.c_void_p]
+    blocks = [libc.malloc(4096) for _ in range(40_000)]  # ~160 MiB below the mmap threshold
+    for b in blocks:
+        ctypes.memset(b, 1, 4096)
+    keep = blocks.pop()  # pins the top of the heap, so free() alone cannot shrink it
+    for b in blocks:
+        libc.free(b)
+    held = read_memory()["anon_mb"]
+    assert malloc_trim()
+    released = held - read_memory()["anon_mb"]
+    libc.free(keep)
+    assert released > 100, f"malloc_trim gave back only {released:.1f} MiB of ~160 MiB freed"
 
 
 @linux_only

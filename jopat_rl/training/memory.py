@@ -19,10 +19,12 @@ Example:
 """
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import resource
 from dataclasses import dataclass, field
 
-__all__ = ["read_memory", "reset_peak", "MemoryTrace"]
+__all__ = ["read_memory", "reset_peak", "malloc_trim", "MemoryTrace"]
 
 _FIELDS = {"VmRSS": "rss_mb", "VmHWM": "peak_mb", "RssAnon": "anon_mb", "RssFile": "file_mb"}
 
@@ -52,6 +54,21 @@ def reset_peak() -> bool:
         return True
     except OSError:
         return False
+
+
+def malloc_trim() -> bool:
+    """Return freed heap pages to the kernel (glibc ``malloc_trim(0)``); ``False`` without glibc.
+
+    A diagnostic: growth of ``RssAnon`` that ``malloc_trim`` takes back is memory the allocator
+    keeps for reuse (fragmentation), not live objects.
+    """
+    name = ctypes.util.find_library("c")
+    try:
+        fn = ctypes.CDLL(name).malloc_trim
+    except (OSError, AttributeError, TypeError):
+        return False
+    fn(0)
+    return True
 
 
 @dataclass
