@@ -5,17 +5,24 @@ Here a shorter run of the same loop (real Meta-World collection + ground-truth t
 replay buffer + the real trainer with checkpoints) must not grow its heap, and the trace must
 catch a leak of the size that would break a 20k-step run.
 """
+import ctypes
+import mmap
 import sys
 
 import pytest
 import torch
 
 from benchmarks.bench_memory import long_run
-import ctypes
-
 from jopat_rl.training.memory import MemoryTrace, malloc_trim, read_memory, reset_peak
 
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/status")
+
+
+def _touched(mib: int) -> mmap.mmap:
+    """Fresh anonymous pages, all written: RSS grows by ``mib`` whatever the allocator holds."""
+    m = mmap.mmap(-1, mib * 2**20, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)  # RssAnon, not shmem
+    m.write(b"\x01" * (mib * 2**20))
+    return m
 
 
 @linux_only
@@ -23,15 +30,14 @@ def test_trace_windows_the_peak_and_sees_a_leak():
     assert reset_peak(), "the kernel refused to reset VmHWM (clear_refs)"
     trace = MemoryTrace()
     trace.record(0)
-    spike = torch.ones(64 * 2**18)  # 64 MiB, freed before the next row
-    del spike
+    _touched(64).close()  # a 64 MiB spike, unmapped before the next row
     trace.record(1)
     trace.record(2)
     assert trace.rows[1]["peak_mb"] - trace.rows[0]["rss_mb"] > 50  # the spike is in window 1 ...
     assert trace.rows[2]["peak_mb"] < trace.rows[1]["peak_mb"] - 50  # ... and not in window 2
     leak = []
     for step in range(3, 23):
-        leak.append(torch.ones(2**18))  # 1 MiB per step
+        leak.append(_touched(1))  # 1 MiB per step
         trace.record(step)
     g = trace.growth(warmup_steps=2, window_steps=3)
     assert g["peak_growth_mb"] > 10 and g["anon_slope_mb_per_1k"] > 500, g
