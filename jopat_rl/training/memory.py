@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import resource
+import statistics
 from dataclasses import dataclass, field
 
 __all__ = ["read_memory", "reset_peak", "malloc_trim", "MemoryTrace"]
@@ -56,16 +58,22 @@ def reset_peak() -> bool:
         return False
 
 
+@functools.cache
+def _libc_malloc_trim():
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c")).malloc_trim
+    except (OSError, AttributeError, TypeError):
+        return None
+
+
 def malloc_trim() -> bool:
     """Return freed heap pages to the kernel (glibc ``malloc_trim(0)``); ``False`` without glibc.
 
     A diagnostic: growth of ``RssAnon`` that ``malloc_trim`` takes back is memory the allocator
     keeps for reuse (fragmentation), not live objects.
     """
-    name = ctypes.util.find_library("c")
-    try:
-        fn = ctypes.CDLL(name).malloc_trim
-    except (OSError, AttributeError, TypeError):
+    fn = _libc_malloc_trim()
+    if fn is None:
         return False
     fn(0)
     return True
@@ -78,7 +86,7 @@ class MemoryTrace:
     rows: list[dict] = field(default_factory=list)
 
     def __post_init__(self):
-        self.windowed = reset_peak()
+        reset_peak()
 
     def record(self, step: int) -> dict:
         row = {"step": int(step), **read_memory()}
@@ -104,13 +112,10 @@ class MemoryTrace:
         start = self.peak(warmup_steps, warmup_steps + window_steps)
         end = self.peak(last - window_steps, last)
         pts = [(r["step"], r["anon_mb"]) for r in self.rows if r["step"] > warmup_steps]
-        slope = float("nan")
-        if len(pts) >= 2:
-            mx = sum(p[0] for p in pts) / len(pts)
-            my = sum(p[1] for p in pts) / len(pts)
-            var = sum((p[0] - mx) ** 2 for p in pts)
-            if var > 0:
-                slope = 1000.0 * sum((p[0] - mx) * (p[1] - my) for p in pts) / var
+        try:
+            slope = 1000.0 * statistics.linear_regression(*zip(*pts)).slope
+        except (statistics.StatisticsError, TypeError):  # fewer than 2 rows, or all at one step
+            slope = float("nan")
         return {"start_peak_mb": start, "end_peak_mb": end, "peak_growth_mb": end - start,
                 "anon_slope_mb_per_1k": slope, "steps": last}
 
