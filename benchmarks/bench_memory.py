@@ -41,7 +41,7 @@ from jopat_rl.data.sources import MetaWorldRolloutSource
 from jopat_rl.data.windows import WindowSpec, build_window_samples, compute_window_tracks
 from jopat_rl.tracks.grid import query_grid
 from jopat_rl.training import TrainConfig, train
-from jopat_rl.training.builders import make_model
+from recipes.common.builders import make_model
 from jopat_rl.training.memory import MemoryTrace, malloc_trim
 
 

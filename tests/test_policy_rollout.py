@@ -12,7 +12,8 @@ from torchrl.envs import TransformedEnv
 
 from jopat_rl import JOPATConfig
 from jopat_rl.envs import make_metaworld_env
-from jopat_rl.modules import JOPATWorldModel, make_jopat_policy, make_policy_transforms
+from jopat_rl.modules import JOPATWorldModel, make_jopat_policy
+from jopat_rl.transforms import make_policy_transforms
 
 
 def make_env(cfg):

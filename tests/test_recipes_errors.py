@@ -13,8 +13,8 @@ from hydra import compose, initialize_config_dir
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from jopat_rl.training import builders  # noqa: E402
-from jopat_rl.training.recipe_config import RecipeConfigError  # noqa: E402
+from recipes.common import builders  # noqa: E402
+from recipes.common.recipe_config import RecipeConfigError  # noqa: E402
 
 
 def _cfg(recipe, overrides, name="config"):

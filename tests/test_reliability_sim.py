@@ -1,5 +1,5 @@
 """Simulator faults: a step that raises or goes numerically unstable ends that episode as a failure,
-the reason is recorded, and the evaluation continues (jopat_rl.evaluation.FaultGuard)."""
+the reason is recorded, and the evaluation continues (jopat_rl.envs.fault_guard.FaultGuard)."""
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -14,7 +14,8 @@ from torchrl.envs import EnvBase  # noqa: E402
 
 from jopat_rl.envs.metaworld import make_metaworld_env  # noqa: E402
 from jopat_rl.envs.perturbations import InjectedSimFault, SimFault  # noqa: E402
-from jopat_rl.evaluation import FAULT_CODE, FaultGuard, evaluate  # noqa: E402
+from jopat_rl.envs.fault_guard import FAULT_CODE, FaultGuard  # noqa: E402
+from jopat_rl.evaluation import evaluate  # noqa: E402
 from jopat_rl.experts import make_metaworld_expert  # noqa: E402
 
 

@@ -10,8 +10,9 @@ import torch
 
 from jopat_rl import keys as K
 from jopat_rl.data.buffers import FrameStore, mixed_buffer, samples_from_source, window_buffer
-from jopat_rl.data.sources import LeRobotSource, MetaWorldRolloutSource, VideoFolderSource, decode_video
-from jopat_rl.tracks.cache import TrackCache, extract_tracks
+from jopat_rl.data.sources import LeRobotSource, MetaWorldRolloutSource, VideoFolderSource
+from jopat_rl.data.video import decode_video
+from jopat_rl.data.track_cache import TrackCache, extract_tracks
 
 
 GRID = 10  # N = 100 points, 64x64 frames: the shapes of JOPATConfig.tiny()

@@ -14,7 +14,7 @@ from tensordict import TensorDict
 
 import jopat_rl.tracks
 from jopat_rl.data.sources import EpisodeListSource, VideoFolderSource
-from jopat_rl.tracks.cache import TrackCache, extract_tracks, merge_caches, parse_shard
+from jopat_rl.data.track_cache import TrackCache, extract_tracks, merge_caches, parse_shard
 
 REPO = Path(jopat_rl.tracks.__file__).resolve().parents[2]
 
@@ -43,7 +43,7 @@ def videos(tmp_path_factory):
 
 
 def _cli(videos, cache, shard, *extra, progress=False):
-    cmd = [sys.executable, "-m", "jopat_rl.tracks.cache", "--source", f"video_folder:{videos}", "--cache", str(cache),
+    cmd = [sys.executable, "-m", "jopat_rl.data.track_cache", "--source", f"video_folder:{videos}", "--cache", str(cache),
            "--shard", shard, "--grid-size", "5", *extra] + ([] if progress else ["--no-progress"])
     env = dict(os.environ, PYTHONPATH=str(REPO))
     return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -20,7 +20,7 @@ DRIVER = textwrap.dedent("""
     from jopat_rl import JOPATConfig
     from jopat_rl.modules import JOPATWorldModel
     from jopat_rl.training import TrainConfig, train, seed_everything
-    from jopat_rl.training.builders import make_synthetic_sampler
+    from recipes.common.builders import make_synthetic_sampler
     run_dir, slow = sys.argv[1], float(sys.argv[2])
     seed_everything(0)
     cfg = JOPATConfig.tiny(depth=1)

@@ -3,6 +3,7 @@
 from jopat_rl.data.buffers import FrameStore, mixed_buffer, window_buffer
 from jopat_rl.data.sources import LeRobotSource, MetaWorldRolloutSource, VideoFolderSource
 from jopat_rl.data.synthetic import make_synthetic_batch
+from jopat_rl.data.track_cache import TrackCache, extract_tracks, merge_caches
 from jopat_rl.data.windows import WindowSpec, build_window_samples, window_indices
 
 __all__ = [
@@ -13,6 +14,9 @@ __all__ = [
     "MetaWorldRolloutSource",
     "VideoFolderSource",
     "make_synthetic_batch",
+    "TrackCache",
+    "extract_tracks",
+    "merge_caches",
     "WindowSpec",
     "build_window_samples",
     "window_indices",

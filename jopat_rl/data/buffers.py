@@ -87,7 +87,7 @@ def samples_from_source(source, cache, store: FrameStore, spec: WindowSpec = Win
                         on_short: str = "skip") -> TensorDict:
     """Window samples (index mode) of every episode of ``source`` with tracks from ``cache``.
 
-    ``cache`` is a :class:`~jopat_rl.tracks.cache.TrackCache` (``None``: no track keys, for tests
+    ``cache`` is a :class:`~jopat_rl.data.track_cache.TrackCache` (``None``: no track keys, for tests
     of the action/frame path). ``action_free=True`` drops actions even if the source has them.
     Episodes shorter than a window are skipped with a logged warning.
     """

@@ -10,11 +10,10 @@ runs, used for sharding and cache names):
 * ``source.default_tracker()`` -> the tracker tracks should come from (LK for ordinary video,
   simulator ground truth for rollouts).
 
-Video decoding uses PyAV (it bundles FFmpeg). lerobot's own decoders are not used for frames:
-its ``pyav`` backend is broken against torchvision 0.29 and ``torchcodec`` needs the FFmpeg
-shared libraries (missing on the reference machine), so :class:`LeRobotSource` reads metadata
-and actions with ``LeRobotDataset(repo_id, root=...)`` and decodes the episode's slice of the v3
-video file itself, by the ``from_timestamp``/``to_timestamp`` the dataset records.
+:class:`LeRobotSource` reads metadata and actions with ``LeRobotDataset(repo_id, root=...)`` and
+decodes the episode's slice of the v3 video file with :func:`jopat_rl.data.video.decode_video`,
+by the ``from_timestamp``/``to_timestamp`` the dataset records (see :mod:`jopat_rl.data.video`
+for why lerobot's own decoders are not used).
 
 Example (a folder with one mp4)::
 
@@ -33,131 +32,18 @@ Example (a folder with one mp4)::
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch
 from tensordict import TensorDict
 
 from jopat_rl import keys as K
+from jopat_rl.data.episode import DataError, Episode, validate_episode
+from jopat_rl.data.video import CorruptVideoError, decode_video, resize_frames
 
-__all__ = ["Episode", "decode_video", "VideoFolderSource", "LeRobotSource", "MetaWorldRolloutSource",
-           "EpisodeListSource", "DataError", "CorruptVideoError", "validate_episode"]
-
-
-class DataError(ValueError):
-    """Bad input data; the message names the file and/or episode."""
-
-
-class CorruptVideoError(DataError):
-    """A video file cannot be decoded, or decodes to fewer frames than it declares."""
-
-
-def validate_episode(data: TensorDict, where: str, size: tuple[int, int] | None = None) -> None:
-    """Raise :class:`DataError` (prefixed with ``where``, e.g. ``"episode 3 (clip.mp4)"``) unless
-    ``pixels`` is uint8 ``[T, 3, H, W]`` (``size = (W, H)`` if given) and every other float entry is
-    finite with ``T`` rows."""
-    px = data.get(K.PIXELS, None)
-    if px is None:
-        raise DataError(f"{where}: no {K.PIXELS!r} entry; has {sorted(map(str, data.keys()))}")
-    shape = tuple(px.shape)
-    if px.ndim != 4 or shape[1] != 3:
-        hint = " (channels last? expected channels first [T, 3, H, W])" if px.ndim == 4 and shape[-1] == 3 else ""
-        raise DataError(f"{where}: {K.PIXELS!r}: expected [T, 3, H, W], got {list(shape)}{hint}")
-    if px.dtype != torch.uint8:
-        raise DataError(f"{where}: {K.PIXELS!r}: expected dtype uint8 (0-255), got {px.dtype}")
-    if size is not None and (shape[3], shape[2]) != tuple(size):
-        raise DataError(f"{where}: {K.PIXELS!r}: expected frames of W x H = {size[0]} x {size[1]}, "
-                        f"got {shape[3]} x {shape[2]}")
-    for key, value in data.items(True, True):
-        if key == K.PIXELS or not isinstance(value, torch.Tensor):
-            continue
-        if value.shape[0] != shape[0]:
-            raise DataError(f"{where}: {key!r} has {value.shape[0]} rows but there are {shape[0]} frames")
-        if value.is_floating_point() and not torch.isfinite(value).all():
-            bad = (~torch.isfinite(value)).reshape(value.shape[0], -1).any(-1).nonzero().reshape(-1)
-            raise DataError(f"{where}: {key!r} has NaN or inf at rows {bad[:10].tolist()}"
-                            f"{' ...' if len(bad) > 10 else ''} ({len(bad)} of {value.shape[0]})")
-
-
-@dataclass
-class Episode:
-    """One episode: ``data`` TensorDict ``[T]`` (``pixels``, optional ``action``) + tracker input."""
-
-    episode_id: int
-    data: TensorDict
-    fps: float
-    name: str = ""
-    track_frames: Any = None
-    info: dict = field(default_factory=dict)
-
-    def __post_init__(self):
-        if self.track_frames is None:
-            self.track_frames = self.data[K.PIXELS]
-
-
-def _resize(frames: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
-    import cv2
-
-    if size is None:
-        return frames
-    w, h = size
-    if frames.shape[1:3] == (h, w):
-        return frames
-    interp = cv2.INTER_AREA if frames.shape[1] > h else cv2.INTER_LINEAR
-    return np.stack([cv2.resize(f, (w, h), interpolation=interp) for f in frames])
-
-
-def _resample(times: np.ndarray, fps: float, start: float | None = None, end: float | None = None) -> np.ndarray:
-    """Indices of the source frames nearest to ``start + k / fps`` for ``start + k/fps <= end``."""
-    start = times[0] if start is None else start
-    end = times[-1] if end is None else end
-    n = int(np.floor((end - start) * fps + 1e-6)) + 1
-    targets = start + np.arange(n) / fps
-    pos = np.clip(np.searchsorted(times, targets), 1, len(times) - 1)
-    left, right = times[pos - 1], times[pos]
-    return np.where(np.abs(targets - left) <= np.abs(right - targets), pos - 1, pos)
-
-
-def decode_video(path: str | os.PathLike, fps: float | None = None, size: tuple[int, int] | None = None,
-                 start: float | None = None, end: float | None = None) -> tuple[torch.Tensor, float]:
-    """Decode an ordinary video with PyAV into uint8 ``[T, 3, H, W]``, resized to ``size = (W, H)``
-    and resampled to ``fps`` (nearest source frame to each target time) between ``start`` and ``end``
-    seconds (inclusive, default: whole video). Returns ``(frames, fps_out)``."""
-    import av
-
-    frames, times = [], []
-    try:
-        with av.open(str(path)) as c:
-            if not c.streams.video:
-                raise CorruptVideoError(f"{path}: no video stream")
-            stream = c.streams.video[0]
-            src_fps = float(stream.average_rate) if stream.average_rate else None
-            declared = int(stream.frames or 0)
-            for fr in c.decode(stream):
-                t = float(fr.time) if fr.time is not None else len(times) / (src_fps or 30.0)
-                if start is not None and t < start - 1e-3:
-                    continue
-                if end is not None and t > end + 1e-3:
-                    break
-                frames.append(fr.to_ndarray(format="rgb24"))
-                times.append(t)
-    except av.error.FFmpegError as err:
-        raise CorruptVideoError(f"{path}: corrupt or truncated video, decoding failed after {len(frames)} "
-                                f"frames: {err}") from err
-    if not frames:
-        raise CorruptVideoError(f"{path}: no video frames decoded (start={start}, end={end})")
-    if start is None and end is None and declared and len(frames) < declared:
-        raise CorruptVideoError(f"{path}: truncated video: {len(frames)} of the {declared} declared frames decoded")
-    arr, times = np.stack(frames), np.asarray(times)
-    out_fps = src_fps or (len(times) - 1) / max(times[-1] - times[0], 1e-6)
-    if fps is not None:
-        arr = arr[_resample(times, fps, start=times[0], end=times[-1])]
-        out_fps = float(fps)
-    arr = _resize(arr, size)
-    return torch.from_numpy(np.ascontiguousarray(arr.transpose(0, 3, 1, 2))), float(out_fps)
+__all__ = ["VideoFolderSource", "LeRobotSource", "MetaWorldRolloutSource", "EpisodeListSource"]
 
 
 class VideoFolderSource:
@@ -295,7 +181,7 @@ class LeRobotSource:
                 arr = (arr * 255).round().clip(0, 255).astype(np.uint8) if arr.max() <= 1.0 else arr.astype(np.uint8)
             if arr.shape[1] == 3:
                 arr = arr.transpose(0, 2, 3, 1)
-            frames = torch.from_numpy(np.ascontiguousarray(_resize(arr, self.size).transpose(0, 3, 1, 2)))
+            frames = torch.from_numpy(np.ascontiguousarray(resize_frames(arr, self.size).transpose(0, 3, 1, 2)))
         if frames.shape[0] != T:
             raise DataError(f"{where}: {T} rows but {frames.shape[0]} frames of {self.camera_key}")
         d = {K.PIXELS: frames}

@@ -11,7 +11,6 @@ from jopat_rl.envs.metaworld import METAWORLD_CAMERAS, MetaWorldEnv, make_metawo
 from jopat_rl.envs.rendering import RenderSettings, make_renderer
 from jopat_rl.envs.so101 import SO101SimEnv, make_so101_env
 from jopat_rl.envs.so101_robot import SimSO101Robot, SO101Kinematics, SO101RobotEnv
-from jopat_rl.envs.transforms import frame_history, with_frame_history
 
 __all__ = [
     "LIBERO_MAX_STEPS",
@@ -27,6 +26,4 @@ __all__ = [
     "SimSO101Robot",
     "SO101Kinematics",
     "SO101RobotEnv",
-    "frame_history",
-    "with_frame_history",
 ]

@@ -100,7 +100,7 @@ def make_libero_env(task_suite: str = "libero_spatial", task_id: int = 0, *, ima
         ),
     )
     if frame_history:
-        from jopat_rl.envs.transforms import with_frame_history
+        from jopat_rl.transforms import with_policy_transforms
 
-        env = with_frame_history(env, frame_history)
+        env = with_policy_transforms(env, frame_history)
     return env

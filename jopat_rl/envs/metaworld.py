@@ -273,7 +273,7 @@ def make_metaworld_env(
     """Build a :class:`MetaWorldEnv`; optionally add the two-frame ``"pixels_history"``.
 
     ``frame_history=N`` (N >= 2) appends torchrl ``CatFrames(N, dim=-4)`` writing
-    ``"pixels_history"`` ``uint8 [N, 3, H, W]`` (see :func:`jopat_rl.envs.transforms.frame_history`).
+    ``"pixels_history"`` ``uint8 [N, 3, H, W]`` (see :func:`jopat_rl.transforms.frame_history`).
     Other keyword arguments go to :class:`MetaWorldEnv`.
 
     Example:
@@ -284,7 +284,7 @@ def make_metaworld_env(
     """
     env: EnvBase = MetaWorldEnv(task=task, seed=seed, camera=camera, image_size=image_size, **kwargs)
     if frame_history:
-        from jopat_rl.envs.transforms import with_frame_history
+        from jopat_rl.transforms import with_policy_transforms
 
-        env = with_frame_history(env, frame_history)
+        env = with_policy_transforms(env, frame_history)
     return env

@@ -215,7 +215,7 @@ def make_so101_env(task: str = "SO101PickPlace-v0", seed: int = 0, image_size: i
     """:class:`SO101SimEnv` + ``InitTracker`` (+ ``"pixels_history"`` with ``frame_history=2``)."""
     env = TransformedEnv(SO101SimEnv(task=task, seed=seed, image_size=image_size, **kwargs), InitTracker())
     if frame_history:
-        from jopat_rl.envs.transforms import with_frame_history
+        from jopat_rl.transforms import with_policy_transforms
 
-        env = with_frame_history(env, frame_history)
+        env = with_policy_transforms(env, frame_history)
     return env

@@ -10,7 +10,7 @@ from jopat_rl.modules.latent_encoder import (
 )
 from jopat_rl.modules.normalizer import Normalizer
 from jopat_rl.modules.observation_encoder import ObservationEncoder
-from jopat_rl.modules.policy import JOPATActor, make_jopat_policy, make_policy_transforms
+from jopat_rl.modules.policy import JOPATActor, make_jopat_policy
 from jopat_rl.modules.task_encoder import TaskEmbedding, TextTaskEncoder, task_index_of
 from jopat_rl.modules.track_patchifier import TrackHead, TrackPatchifier, VisibilityHead
 from jopat_rl.modules.world_model import JOPATWorldModel
@@ -26,7 +26,6 @@ __all__ = [
     "ObservationEncoder",
     "JOPATActor",
     "make_jopat_policy",
-    "make_policy_transforms",
     "TaskEmbedding",
     "TextTaskEncoder",
     "task_index_of",

@@ -8,8 +8,8 @@ once, the first 8 actions of the chunk are executed one per env step, then it re
 The normalisation statistics live in the world model's buffers, so saving the policy's
 ``state_dict`` (or :meth:`JOPATWorldModel.save`) keeps them.
 
-:func:`make_policy_transforms` gives the env-side transforms the policy expects
-(``InitTracker`` for the replanning counter and ``CatFrames`` for ``o_{t-1:t}``).
+:func:`jopat_rl.transforms.make_policy_transforms` gives the env-side transforms the policy
+expects (``InitTracker`` for the replanning counter and ``CatFrames`` for ``o_{t-1:t}``).
 
 Examples:
     >>> import torch
@@ -29,7 +29,6 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.envs import Compose, InitTracker
 from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
 
 from jopat_rl import keys
@@ -85,7 +84,7 @@ class JOPATActor(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg = self.world_model.cfg
-        hint = " (add jopat_rl.modules.make_policy_transforms to the env)"
+        hint = " (add jopat_rl.transforms.make_policy_transforms to the env)"
         pixels = require(tensordict, self.pixels_key, hint)
         batch_shape = tensordict.batch_size
         frame_shape = (cfg.obs_history, 3, cfg.image_size, cfg.image_size)
@@ -159,7 +158,7 @@ def make_jopat_policy(
     """Receding-horizon JOPAT policy: sample ``K`` actions, execute ``replan_interval``, replan.
 
     ``replan_interval`` defaults to ``cfg.executed_prefix`` (8 in the paper). The env must
-    carry an ``is_init`` entry (torchrl ``InitTracker``), see :func:`make_policy_transforms`.
+    carry an ``is_init`` entry (torchrl ``InitTracker``), see :func:`jopat_rl.transforms.make_policy_transforms`.
     """
     cfg = world_model.cfg
     actor = JOPATActor(world_model, return_predictions=return_predictions, **actor_kwargs)
@@ -172,15 +171,4 @@ def make_jopat_policy(
     )
 
 
-def make_policy_transforms(cfg, pixels_key=keys.PIXELS, out_key=keys.PIXELS_HISTORY) -> Compose:
-    """``InitTracker`` + the ``cfg.obs_history``-frame ``pixels_history`` the policy conditions on.
-
-    See :func:`jopat_rl.envs.transforms.frame_history`: on reset the first frame is repeated,
-    i.e. ``o_{-1} = o_0``, matching the window convention of the training data.
-    """
-    from jopat_rl.envs.transforms import frame_history
-
-    return Compose(InitTracker(), frame_history(cfg.obs_history, pixels_key, out_key))
-
-
-__all__ = ["JOPATActor", "RecedingHorizonWrapper", "make_jopat_policy", "make_policy_transforms"]
+__all__ = ["JOPATActor", "RecedingHorizonWrapper", "make_jopat_policy"]

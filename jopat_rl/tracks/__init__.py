@@ -1,7 +1,10 @@
-"""Point trackers (simulator ground truth, Lucas-Kanade, CoTracker3), query grids, metrics, caches."""
+"""Point trackers (simulator ground truth, Lucas-Kanade, CoTracker3), query grids and TAP-Vid metrics.
+
+The per-window track cache that runs these trackers over a data source is
+:mod:`jopat_rl.data.track_cache`; this package imports nothing from :mod:`jopat_rl.data`.
+"""
 
 from jopat_rl.tracks.base import PointTracker, TrackResult
-from jopat_rl.tracks.cache import TrackCache, extract_tracks, merge_caches
 from jopat_rl.tracks.cotracker import CoTrackerTracker
 from jopat_rl.tracks.grid import query_grid
 from jopat_rl.tracks.lucas_kanade import LucasKanadeTracker
@@ -11,9 +14,6 @@ from jopat_rl.tracks.sim_ground_truth import SimGroundTruthTracker
 __all__ = [
     "PointTracker",
     "TrackResult",
-    "TrackCache",
-    "extract_tracks",
-    "merge_caches",
     "CoTrackerTracker",
     "query_grid",
     "LucasKanadeTracker",

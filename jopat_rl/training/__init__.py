@@ -1,5 +1,5 @@
-"""Training infrastructure for the recipes: EMA, LR schedules, checkpoints, seeding, DDP, loggers,
-the training loop, and the Meta-World data / report builders the recipes share.
+"""Training infrastructure: EMA, LR schedules, checkpoints, seeding, DDP and the training loop.
+Recipe glue (data builders, reports, config checks) lives in ``recipes/common``.
 
 One concept per module:
 
@@ -8,17 +8,12 @@ One concept per module:
 * :mod:`.checkpoint`   atomic, rotating checkpoints and exact resume
 * :mod:`.seeding`      seeds and RNG states
 * :mod:`.distributed`  torchrun + DistributedDataParallel (NCCL / gloo)
-* :mod:`.loggers`      torchrl CSV / TensorBoard / W&B-offline loggers
 * :mod:`.trainer`      the loop (:func:`train`)
-* :mod:`.builders`     ``make_*`` builders the recipes share (data, model, policy, evaluation)
-* :mod:`.report`       run-directory artefacts (metrics.json, plots, tables, track overlay, video)
-* :mod:`.recipe_config` validation of recipe configs before any long work starts
 """
 
 from jopat_rl.training.checkpoint import CheckpointManager, atomic_torch_save, load_world_model
 from jopat_rl.training.distributed import DistInfo, LossWrapper, cleanup_distributed, init_distributed, wrap_ddp
 from jopat_rl.training.ema import EMA, ema_decay_at
-from jopat_rl.training.loggers import make_logger
 from jopat_rl.training.schedules import lr_multiplier, make_lr_schedule
 from jopat_rl.training.seeding import get_rng_state, seed_everything, set_rng_state
 from jopat_rl.training.trainer import TrainConfig, TrainResult, train
@@ -26,7 +21,7 @@ from jopat_rl.training.trainer import TrainConfig, TrainResult, train
 __all__ = [
     "CheckpointManager", "atomic_torch_save", "load_world_model",
     "DistInfo", "LossWrapper", "cleanup_distributed", "init_distributed", "wrap_ddp",
-    "EMA", "ema_decay_at", "make_logger", "lr_multiplier", "make_lr_schedule",
+    "EMA", "ema_decay_at", "lr_multiplier", "make_lr_schedule",
     "get_rng_state", "seed_everything", "set_rng_state",
     "TrainConfig", "TrainResult", "train",
 ]

@@ -21,8 +21,8 @@ from torchrl._utils import timeit  # noqa: E402
 def run(cfg) -> dict:
     from omegaconf import OmegaConf
 
-    from jopat_rl.training import make_logger
-    from jopat_rl.training.report import ablation_table, plot_loss_curves, success_table, write_json
+    from jopat_rl.loggers import make_logger
+    from recipes.common.report import ablation_table, plot_loss_curves, success_table, write_json
     from recipes.ablate import utils
     from recipes.common import stages
 

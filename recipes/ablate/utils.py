@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from jopat_rl.config import VARIANTS
-from jopat_rl.training.recipe_config import Checker
+from recipes.common.recipe_config import Checker
 from recipes.common import checks, stages
 
 ARMS = ("pretrained", "scratch")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from jopat_rl.config import VARIANTS
 from jopat_rl.envs.metaworld import METAWORLD_CAMERAS
-from jopat_rl.training.loggers import LOGGERS, check_logger_available
+from jopat_rl.loggers import LOGGERS, check_logger_available
 from jopat_rl.training.schedules import SCHEDULES
 
 _TRAIN_KEYS = ("steps", "batch_size", "lr", "weight_decay", "betas", "schedule", "warmup_steps", "min_lr_ratio",

@@ -28,7 +28,7 @@ def translate_argv(argv: list[str] | None = None) -> None:
 
 def run_or_exit(fn, cfg):
     """Call ``fn(cfg)``; print config errors as a short message (no traceback) and exit 2."""
-    from jopat_rl.training.recipe_config import RecipeConfigError
+    from recipes.common.recipe_config import RecipeConfigError
 
     try:
         return fn(cfg)

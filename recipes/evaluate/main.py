@@ -19,8 +19,8 @@ def run(cfg) -> dict:
     from omegaconf import OmegaConf
 
     from jopat_rl.evaluation import evaluate
-    from jopat_rl.training import builders
-    from jopat_rl.training.report import success_table, write_json
+    from recipes.common import builders
+    from recipes.common.report import success_table, write_json
     from recipes.common import stages
     from recipes.evaluate import utils
 

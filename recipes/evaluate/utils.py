@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from jopat_rl.training.recipe_config import Checker
+from recipes.common.recipe_config import Checker
 from recipes.common import checks
 
 
@@ -44,7 +44,7 @@ def make_model(cfg):
 def make_env_factory(cfg, model):
     from torchrl.envs import InitTracker
 
-    from jopat_rl.training import builders
+    from recipes.common import builders
 
     kind = cfg.env.kind
     if kind == "metaworld":

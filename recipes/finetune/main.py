@@ -41,7 +41,7 @@ def run(cfg) -> dict:
                              *stages.summary_lines(results)]))
             out["results"] = metrics["results"]
         else:
-            from jopat_rl.training.report import plot_loss_curves, write_json
+            from recipes.common.report import plot_loss_curves, write_json
 
             plot_loss_curves({"finetune": res.history}, run_dir / "loss_curves.png")
             write_json(run_dir / "metrics.json", {**out, "data": data.info})

@@ -30,7 +30,7 @@ def run(cfg) -> dict:
         if dist_info.is_main:
             res.sampling_model.save(run_dir / "model_ema.pt")
             out["model_ema"] = str(run_dir / "model_ema.pt")
-            from jopat_rl.training.report import plot_loss_curves, write_json
+            from recipes.common.report import plot_loss_curves, write_json
 
             plot_loss_curves({"pretrain": res.history}, run_dir / "loss_curves.png", title="JOPAT video pretraining")
             write_json(run_dir / "metrics.json", {**out, "data": data.info,

@@ -4,7 +4,7 @@
 #   torchrun --nproc_per_node=8 recipes/pretrain/main.py --config-name=paper_libero90 \
 #       data.root=/data/libero_90_lerobot model.latent_encoder_path=/models/sdxl-vae \
 #       model.encoder_weights=/models/resnet18.pth
-# 8 GPUs x batch 18 = 144. Tracks: CoTracker3 offline (python -m jopat_rl.tracks.cache) into work_dir/tracks.
+# 8 GPUs x batch 18 = 144. Tracks: CoTracker3 offline (python -m jopat_rl.data.track_cache) into work_dir/tracks.
 defaults:
   - config
   - _self_

@@ -51,7 +51,7 @@ def run(cfg) -> dict:
                                   extra={"data": data.info}, video=bool(cfg.eval.video))
     wall = time.perf_counter() - t_start
     metrics["wall_time_s"] = round(wall, 1)
-    from jopat_rl.training.report import write_json
+    from recipes.common.report import write_json
 
     write_json(run_dir / "metrics.json", metrics)
     if logger is not None:

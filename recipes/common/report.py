@@ -16,13 +16,13 @@ __all__ = ["write_json", "plot_loss_curves", "success_table", "plot_track_overla
            "ablation_table"]
 
 
-def _plt():
-    import matplotlib
+def _subplots(nrows: int, ncols: int, figsize, **kwargs):
+    """A figure and its axes without pyplot: ``Figure`` draws on its own Agg canvas, so the
+    caller's matplotlib backend is never switched and no global figure state is kept."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(nrows, ncols, **kwargs)
 
 
 def write_json(path: str | os.PathLike, data) -> Path:
@@ -55,9 +55,8 @@ def _smooth(y: Sequence[float], k: int) -> np.ndarray:
 
 def plot_loss_curves(histories: Mapping[str, list[dict]], path: str | os.PathLike, title: str = "JOPAT training") -> Path:
     """One panel per stage: total loss and each ``loss_*`` term (moving average over 20 steps)."""
-    plt = _plt()
     stages = [(n, h) for n, h in histories.items() if h]
-    fig, axes = plt.subplots(1, max(1, len(stages)), figsize=(5.5 * max(1, len(stages)), 3.6), squeeze=False)
+    fig, axes = _subplots(1, max(1, len(stages)), figsize=(5.5 * max(1, len(stages)), 3.6), squeeze=False)
     for ax, (name, hist) in zip(axes[0], stages):
         steps = [r["step"] for r in hist]
         for key in ("loss", "loss_action", "loss_latent", "loss_track", "loss_visibility"):
@@ -71,7 +70,6 @@ def plot_loss_curves(histories: Mapping[str, list[dict]], path: str | os.PathLik
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return Path(path)
 
 
@@ -113,7 +111,6 @@ def plot_track_overlay(model, window, path: str | os.PathLike, rotate_180: bool 
     probability > 0.5, hollow otherwise. Returns ``None`` for variants without tracks."""
     if not model.cfg.has_track:
         return None
-    plt = _plt()
     model.eval()
     frames = window["pixels_history"].unsqueeze(0)
     out = model.predict(frames, generator=torch.Generator().manual_seed(seed))
@@ -126,7 +123,7 @@ def plot_track_overlay(model, window, path: str | os.PathLike, rotate_180: bool 
     if rotate_180:  # display only: the corner cameras render upside-down
         img = img[::-1, ::-1]
         pred, gt = (S - 1) - pred, (S - 1) - gt
-    fig, axes = plt.subplots(1, 2, figsize=(9, 4.6))
+    fig, axes = _subplots(1, 2, figsize=(9, 4.6))
     for ax, (name, tr, vis, col) in zip(axes, [("ground truth (sim)", gt, gvis, "tab:green"),
                                                ("JOPAT prediction", pred, pvis, "tab:orange")]):
         ax.imshow(img, extent=(-0.5, S - 0.5, S - 0.5, -0.5))
@@ -150,21 +147,20 @@ def plot_track_overlay(model, window, path: str | os.PathLike, rotate_180: bool 
     fig.suptitle(f"{title}: {tr.shape[0]}-step tracks of the {tr.shape[1]}-point grid", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return Path(path)
 
 
 def record_rollout_video(policy, env, path: str | os.PathLike, max_steps: int, rotate_180: bool = True,
                          fps: int = 20) -> dict:
     """Roll ``policy`` out once in ``env`` and write the frames to ``path`` (mp4 via PyAV)."""
-    from jopat_rl.evaluation import MP4Logger
+    from jopat_rl.loggers import MP4Logger
 
     td = env.rollout(max_steps, policy, break_when_any_done=True)
     frames = torch.cat([td["pixels"], td["next", "pixels"][-1:]])
     if rotate_180:
         frames = frames.flip(-1, -2)
     path = Path(path)
-    logger = MP4Logger(path.parent, fps=fps)
+    logger = MP4Logger(path.stem, path.parent, fps=fps)
     logger.log_video(path.stem, frames.unsqueeze(0))
     success = bool(td["next", "success"].any())
     return {"path": str(path), "steps": int(td.batch_size[0]), "success": success}

@@ -24,7 +24,7 @@ into separate roots merged with :func:`merge_caches`.
 
 Command line (progress bar on stderr)::
 
-    python -m jopat_rl.tracks.cache --source video_folder:/data/videos --fps 10 --size 224 \\
+    python -m jopat_rl.data.track_cache --source video_folder:/data/videos --fps 10 --size 224 \\
         --cache /data/track_cache --shard 0/2
 
 Example:

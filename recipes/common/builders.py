@@ -2,7 +2,7 @@
 
 Meta-World data without any download: scripted-expert rollouts rendered at the model's
 resolution (:class:`~jopat_rl.data.sources.MetaWorldRolloutSource`), simulator ground-truth
-point tracks cached on disk (:func:`~jopat_rl.tracks.cache.extract_tracks`), and torchrl replay
+point tracks cached on disk (:func:`~jopat_rl.data.track_cache.extract_tracks`), and torchrl replay
 buffers over a shared :class:`~jopat_rl.data.buffers.FrameStore`:
 
 * demonstrations of the target task (actions kept);
@@ -55,7 +55,7 @@ class MemoSource:
         return self.source.default_tracker()
 
     def load(self, episode_id: int):
-        from jopat_rl.data.sources import Episode
+        from jopat_rl.data.episode import Episode
 
         if episode_id in self._episodes:
             return self._episodes[episode_id]
@@ -115,7 +115,7 @@ def make_metaworld_data(*, task: str | None, num_demos: int, video_tasks: Sequen
     of ``video_tasks``. Track caches under ``work_dir/tracks`` are reused by later runs."""
     from jopat_rl.data.buffers import FrameStore, samples_from_source, window_buffer
     from jopat_rl.data.windows import WindowSpec
-    from jopat_rl.tracks.cache import TrackCache, extract_tracks
+    from jopat_rl.data.track_cache import TrackCache, extract_tracks
 
     work_dir = Path(work_dir)
     spec = WindowSpec()
@@ -188,7 +188,7 @@ def make_eval_env_factory(model_cfg: JOPATConfig, camera: str, max_steps: int, p
     from torchrl.envs import TransformedEnv
 
     from jopat_rl.envs.metaworld import MetaWorldEnv
-    from jopat_rl.modules import make_policy_transforms
+    from jopat_rl.transforms import make_policy_transforms
 
     def factory(task: str, seed: int):
         if not pixels:
@@ -225,7 +225,7 @@ def held_out_window(task: str, camera: str, image_size: int, grid_size: int, ste
                     work_dir: str | os.PathLike, anchor: int = 10) -> TensorDict:
     """One window (with ground-truth tracks and visibility) of a held-out-seed expert episode."""
     from jopat_rl.data.windows import WindowSpec, build_window_samples
-    from jopat_rl.tracks.cache import TrackCache, extract_tracks
+    from jopat_rl.data.track_cache import TrackCache, extract_tracks
 
     src = make_metaworld_source(task, 1, steps, camera, image_size, seed)
     cache = _cache_dir(Path(work_dir) / "tracks", task, 1, steps, camera, image_size, grid_size, seed, 0.0)
@@ -272,7 +272,7 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
     from jopat_rl.data.buffers import FrameStore, samples_from_source, window_buffer
     from jopat_rl.data.sources import LeRobotSource, VideoFolderSource
     from jopat_rl.data.windows import WindowSpec
-    from jopat_rl.tracks.cache import TrackCache, extract_tracks
+    from jopat_rl.data.track_cache import TrackCache, extract_tracks
 
     size = (model_cfg.image_size, model_cfg.image_size)
     if kind == "video_folder":

@@ -1,0 +1,98 @@
+"""Video decoding (PyAV), frame-rate resampling and resizing (OpenCV), apart from the sources.
+
+PyAV bundles FFmpeg, so decoding works without the system FFmpeg libraries that torchcodec needs.
+lerobot's own ``pyav`` backend is broken against torchvision 0.29 (``torchvision.io.VideoReader``
+is gone), so :class:`~jopat_rl.data.sources.LeRobotSource` decodes its episodes' slices here too.
+
+Example (an mp4 of 30 frames at 30 fps, read back at 10 fps and 16x16)::
+
+    >>> import av, numpy as np, tempfile, pathlib
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> with av.open(str(d / "a.mp4"), "w") as c:
+    ...     s = c.add_stream("libx264", rate=30); s.width = s.height = 32; s.pix_fmt = "yuv420p"
+    ...     for i in range(30):
+    ...         f = av.VideoFrame.from_ndarray(np.full((32, 32, 3), i * 8, np.uint8), format="rgb24")
+    ...         _ = [c.mux(p) for p in s.encode(f)]
+    ...     _ = [c.mux(p) for p in s.encode()]
+    >>> frames, fps = decode_video(d / "a.mp4", fps=10, size=(16, 16))
+    >>> tuple(frames.shape), fps
+    ((10, 3, 16, 16), 10.0)
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+
+from jopat_rl.data.episode import DataError
+
+__all__ = ["CorruptVideoError", "decode_video", "resize_frames", "resample_indices"]
+
+
+class CorruptVideoError(DataError):
+    """A video file cannot be decoded, or decodes to fewer frames than it declares."""
+
+
+def resize_frames(frames: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
+    """``[T, H, W, 3]`` frames resized to ``size = (W, H)`` (area filter when shrinking)."""
+    import cv2
+
+    if size is None:
+        return frames
+    w, h = size
+    if frames.shape[1:3] == (h, w):
+        return frames
+    interp = cv2.INTER_AREA if frames.shape[1] > h else cv2.INTER_LINEAR
+    return np.stack([cv2.resize(f, (w, h), interpolation=interp) for f in frames])
+
+
+def resample_indices(times: np.ndarray, fps: float, start: float | None = None, end: float | None = None) -> np.ndarray:
+    """Indices of the source frames nearest to ``start + k / fps`` for ``start + k/fps <= end``."""
+    start = times[0] if start is None else start
+    end = times[-1] if end is None else end
+    n = int(np.floor((end - start) * fps + 1e-6)) + 1
+    targets = start + np.arange(n) / fps
+    pos = np.clip(np.searchsorted(times, targets), 1, len(times) - 1)
+    left, right = times[pos - 1], times[pos]
+    return np.where(np.abs(targets - left) <= np.abs(right - targets), pos - 1, pos)
+
+
+def decode_video(path: str | os.PathLike, fps: float | None = None, size: tuple[int, int] | None = None,
+                 start: float | None = None, end: float | None = None) -> tuple[torch.Tensor, float]:
+    """Decode an ordinary video with PyAV into uint8 ``[T, 3, H, W]``, resized to ``size = (W, H)``
+    and resampled to ``fps`` (nearest source frame to each target time) between ``start`` and ``end``
+    seconds (inclusive, default: whole video). Returns ``(frames, fps_out)``."""
+    import av
+
+    frames, times = [], []
+    try:
+        with av.open(str(path)) as c:
+            if not c.streams.video:
+                raise CorruptVideoError(f"{path}: no video stream")
+            stream = c.streams.video[0]
+            src_fps = float(stream.average_rate) if stream.average_rate else None
+            declared = int(stream.frames or 0)
+            for fr in c.decode(stream):
+                t = float(fr.time) if fr.time is not None else len(times) / (src_fps or 30.0)
+                if start is not None and t < start - 1e-3:
+                    continue
+                if end is not None and t > end + 1e-3:
+                    break
+                frames.append(fr.to_ndarray(format="rgb24"))
+                times.append(t)
+    except av.error.FFmpegError as err:
+        raise CorruptVideoError(f"{path}: corrupt or truncated video, decoding failed after {len(frames)} "
+                                f"frames: {err}") from err
+    if not frames:
+        raise CorruptVideoError(f"{path}: no video frames decoded (start={start}, end={end})")
+    if start is None and end is None and declared and len(frames) < declared:
+        raise CorruptVideoError(f"{path}: truncated video: {len(frames)} of the {declared} declared frames decoded")
+    arr, times = np.stack(frames), np.asarray(times)
+    out_fps = src_fps or (len(times) - 1) / max(times[-1] - times[0], 1e-6)
+    if fps is not None:
+        arr = arr[resample_indices(times, fps, start=times[0], end=times[-1])]
+        out_fps = float(fps)
+    arr = resize_frames(arr, size)
+    return torch.from_numpy(np.ascontiguousarray(arr.transpose(0, 3, 1, 2))), float(out_fps)

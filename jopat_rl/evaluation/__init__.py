@@ -1,0 +1,16 @@
+"""Evaluation: success rates with 95% Wilson intervals, episode lengths and the Table-1 layout.
+
+* :mod:`.loop`     :func:`evaluate`, complete episodes through a TorchRL collector;
+* :mod:`.results`  :class:`TaskResult`, :class:`EvalReport`, :func:`wilson_interval`;
+* :mod:`.tables`   :func:`suite_table` (the paper's Table 1).
+
+The fault wrapper lives with the envs (:class:`jopat_rl.envs.fault_guard.FaultGuard`) and the
+video writer with the loggers (:class:`jopat_rl.loggers.MP4Logger`).
+"""
+
+from jopat_rl.evaluation.loop import episode_stats, evaluate
+from jopat_rl.evaluation.results import EvalReport, TaskResult, wilson_interval
+from jopat_rl.evaluation.tables import TABLE1_COLUMNS, suite_table
+
+__all__ = ["evaluate", "episode_stats", "EvalReport", "TaskResult", "wilson_interval", "TABLE1_COLUMNS",
+           "suite_table"]

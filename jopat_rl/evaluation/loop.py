@@ -1,0 +1,208 @@
+"""The evaluation loop: complete episodes through a TorchRL collector, per task and seed.
+
+:func:`evaluate` runs a policy on one or more tasks through a TorchRL
+:class:`~torchrl.collectors.Collector` that yields complete trajectories
+(``trajs_per_batch``), optionally over ``num_envs`` parallel envs, for every seed in
+``seeds``, and returns an :class:`EvalReport`.
+
+Example (state-only Meta-World with the scripted expert, about 2 s):
+    >>> import os; os.environ.setdefault("MUJOCO_GL", "egl")
+    'egl'
+    >>> from functools import partial
+    >>> from jopat_rl.envs.metaworld import make_metaworld_env
+    >>> from jopat_rl.experts import make_metaworld_expert
+    >>> report = evaluate({"reach-v3": make_metaworld_expert("reach-v3")},
+    ...                   partial(make_metaworld_env, pixels=False), episodes=3, seeds=[0])
+    >>> report["reach-v3"].successes
+    3
+    >>> print(report.table())  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Callable, Mapping, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector
+from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs.utils import RandomPolicy
+
+from jopat_rl.envs.fault_guard import FAULT_CODE, FAULT_REASONS, FaultGuard
+from jopat_rl.evaluation.results import EvalReport, TaskResult
+from jopat_rl.keys import PIXELS, SUCCESS
+from jopat_rl.loggers import MP4Logger
+
+__all__ = ["evaluate", "episode_stats"]
+
+
+def episode_stats(batch: TensorDictBase, success_key=("next", SUCCESS)) -> tuple[list[bool], list[int]]:
+    """Success flag and length of every trajectory in a flat (``traj_format="cat"``) batch."""
+    ids = batch.get(("collector", "traj_ids")).reshape(-1)
+    success = batch.get(success_key).reshape(ids.shape[0], -1).any(-1)
+    flags, lengths = [], []
+    for traj in torch.unique_consecutive(ids):
+        mask = ids == traj
+        flags.append(bool(success[mask].any()))
+        lengths.append(int(mask.sum()))
+    return flags, lengths
+
+
+def _build_env(env_factory: Callable[..., EnvBase], task, seed: int, num_envs: int, parallel: bool,
+               fault_tolerant: bool = False) -> tuple[EnvBase, list]:
+    guards: list[FaultGuard] = []
+
+    def make(i: int):
+        kwargs = {"seed": seed + i}
+        if task is not None:
+            kwargs["task"] = task
+
+        def build():
+            env = env_factory(**kwargs)
+            if fault_tolerant:
+                env = FaultGuard(env)
+                guards.append(env)  # only reachable in this process (num_envs == 1 or SerialEnv)
+            return env
+
+        return build
+
+    if num_envs == 1:
+        return make(0)(), guards
+    cls = ParallelEnv if parallel else SerialEnv
+    return cls(num_envs, [make(i) for i in range(num_envs)]), guards
+
+
+def evaluate(
+    policy,
+    env_factory: Callable[..., EnvBase],
+    episodes: int = 50,
+    seeds: Sequence[int] = (0,),
+    tasks: Sequence[str] | None = None,
+    *,
+    num_envs: int = 1,
+    parallel: bool = True,
+    video_dir: str | Path | None = None,
+    video_key=PIXELS,
+    success_key=("next", SUCCESS),
+    frames_per_batch: int = 200,
+    progress: bool = False,
+    fault_tolerant: bool = True,
+) -> EvalReport:
+    """Evaluate ``policy`` for ``episodes`` episodes per seed on every task.
+
+    Args:
+        policy: a TensorDict policy (e.g. a ``TensorDictModule``), a mapping
+            ``task -> policy`` (scripted experts are per task), or ``"random"`` for
+            torchrl's ``RandomPolicy`` over each env's (batched) action spec.
+        env_factory: called as ``env_factory(task=task, seed=seed)`` (``task`` is omitted
+            when ``tasks`` is None and ``policy`` is not a mapping); must return an
+            ``EnvBase`` whose steps carry ``("next", "success")``.
+        episodes: complete episodes per (task, seed).
+        seeds: one env (or ``num_envs`` envs seeded ``seed, seed+1, ...``) per seed.
+        tasks: task names; defaults to the keys of ``policy`` if it is a mapping.
+        num_envs: > 1 batches that many envs (``ParallelEnv`` if ``parallel`` else ``SerialEnv``).
+        video_dir: if set, a torchrl ``VideoRecorder`` writes one mp4 per task and seed
+            (the ``video_key`` frames of the whole run) under ``video_dir``.
+        frames_per_batch: collector polling granularity.
+        progress: print one line per finished (task, seed).
+        fault_tolerant: wrap every env in :class:`FaultGuard`: a step that raises or goes
+            numerically unstable ends that episode as a failure, recorded in
+            ``TaskResult.faults``, and the evaluation continues.
+
+    Returns:
+        :class:`EvalReport`; ``report.table()`` gives the per-task table with 95% Wilson
+        intervals, ``report.suite_table(suites)`` the Table-1 row.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if isinstance(policy, Mapping):
+        policies = dict(policy)
+        tasks = list(tasks) if tasks is not None else list(policies)
+        missing = [t for t in tasks if t not in policies]
+        if missing:
+            raise KeyError(f"no policy for tasks {missing}; policy mapping has {list(policies)}")
+    else:
+        tasks = list(tasks) if tasks is not None else [None]
+        policies = {t: policy for t in tasks}
+
+    results: dict[str, TaskResult] = {}
+    for task in tasks:
+        flags: list[bool] = []
+        lengths: list[int] = []
+        faults: list[str] = []
+        t0 = time.perf_counter()
+        for seed in seeds:
+            env, guards = _build_env(env_factory, task, int(seed), num_envs, parallel, fault_tolerant)
+            recorder = None
+            if video_dir is not None:
+                env, recorder = _attach_recorder(env, video_dir, f"{task or 'env'}_seed{seed}", video_key)
+            pol = policies[task]
+            if isinstance(pol, str):
+                if pol != "random":
+                    raise ValueError(f"policy strings: only 'random' is known, got {pol!r}")
+                pol = RandomPolicy(env.full_action_spec)
+            collector = Collector(
+                env,
+                pol,
+                frames_per_batch=frames_per_batch,
+                total_frames=-1,
+                trajs_per_batch=episodes,
+                traj_format="cat",
+            )
+            try:
+                batch = next(iter(collector))
+            finally:
+                collector.shutdown()
+                if recorder is not None:
+                    recorder.dump()
+                if not env.is_closed:
+                    env.close()
+            if success_key not in batch.keys(True):
+                raise KeyError(f"the env must output {success_key!r}; the batch has {list(batch.keys(True, True))}")
+            f, lens = episode_stats(batch, success_key)
+            if ("next", FAULT_CODE) in batch.keys(True):
+                faults += _fault_reasons(batch, guards, len(flags), seed, episodes)
+            flags += f[:episodes]
+            lengths += lens[:episodes]
+            if progress:
+                print(f"[evaluate] {task} seed={seed}: {sum(f[:episodes])}/{episodes} successes"
+                      + (f", {len(faults)} faults so far" if faults else ""))
+        name = task if task is not None else "env"
+        results[name] = TaskResult(
+            task=name,
+            episodes=len(flags),
+            successes=int(sum(flags)),
+            mean_length=float(sum(lengths) / len(lengths)),
+            lengths=lengths,
+            success_flags=flags,
+            seconds=time.perf_counter() - t0,
+            faults=faults,
+        )
+    return EvalReport(results)
+
+
+def _fault_reasons(batch: TensorDictBase, guards: list, offset: int, seed: int, episodes: int) -> list[str]:
+    """``"episode i (seed s): reason"`` for every trajectory of ``batch`` that ended in a fault."""
+    ids = batch.get(("collector", "traj_ids")).reshape(-1)
+    codes = batch.get(("next", FAULT_CODE)).reshape(ids.shape[0], -1).amax(-1)
+    records = [r for g in guards for r in g.faults] if len(guards) == 1 else []
+    out = []
+    for i, traj in enumerate(torch.unique_consecutive(ids)[:episodes].tolist()):
+        code = int(codes[ids == traj].max())
+        if code:
+            reason = records.pop(0)["reason"] if records else FAULT_REASONS.get(code, f"fault code {code}")
+            out.append(f"episode {offset + i} (seed {seed}): {reason}")
+    return out
+
+
+def _attach_recorder(env: EnvBase, video_dir, tag: str, video_key):
+    from torchrl.record import VideoRecorder
+
+    recorder = VideoRecorder(logger=MP4Logger(tag, video_dir), tag=tag, in_keys=[video_key], skip=1,
+                             make_grid=False)
+    if not isinstance(env, TransformedEnv):
+        env = TransformedEnv(env)
+    env.append_transform(recorder)
+    return env, recorder
