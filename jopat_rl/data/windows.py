@@ -72,6 +72,13 @@ class WindowSpec:
         """Frames after ``t`` a complete window reaches: ``max(H + F - 1, H_p, K - 1)``."""
         return max(self.future_offset + self.future_frames - 1, self.track_horizon, self.action_horizon - 1)
 
+    @classmethod
+    def from_config(cls, cfg, complete_only: bool = False) -> WindowSpec:
+        """The windows a :class:`~jopat_rl.JOPATConfig` trains on: ``obs_history``, ``future_offset`` (H),
+        ``latent_frames``, ``track_horizon`` (H_p) and ``action_horizon`` (K) come from the config."""
+        return cls(history=cfg.obs_history, future_offset=cfg.future_offset, future_frames=cfg.latent_frames,
+                   track_horizon=cfg.track_horizon, action_horizon=cfg.action_horizon, complete_only=complete_only)
+
 
 def check_shape(key: str, value, expected: Sequence, dtype: torch.dtype | None = None) -> None:
     """Raise ``ValueError`` naming ``key`` unless ``value.shape`` matches ``expected`` (None = any)."""
