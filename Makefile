@@ -40,7 +40,7 @@ install: $(STAMP)
 # The quickstart: Meta-World demos + action-free videos, ground-truth tracks, pretrain,
 # finetune, evaluate on held-out seeds, report in runs/quickstart (about 16 min on 2 idle cores).
 demo: $(STAMP)
-	$(PYTHON) recipes/quickstart/main.py run_dir=runs/quickstart work_dir=runs/cache
+	$(PYTHON) -m recipes.quickstart.main run_dir=runs/quickstart work_dir=runs/cache
 
 summary: $(STAMP)
 	$(PYTHON) -m jopat_rl.summary --preset paper

@@ -33,7 +33,6 @@ STATE = "state"
 SUCCESS = "success"
 PIXELS_HISTORY = "pixels_history"
 TASK_INDEX = "task_index"
-TASK = "task"
 
 FUTURE_PIXELS = "future_pixels"
 FUTURE_LATENT = "future_latent"

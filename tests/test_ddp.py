@@ -125,7 +125,7 @@ def test_pretrain_recipe_under_torchrun_gloo(tmp_path):
     """The same recipe as the single-process run, as 2 CPU processes (synthetic data to stay short)."""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--rdzv-backend=c10d",
-           "--rdzv-endpoint=127.0.0.1:0", "recipes/pretrain/main.py", "--smoke", "ddp.backend=gloo",
+           "--rdzv-endpoint=127.0.0.1:0", "-m", "recipes.pretrain.main", "--smoke", "ddp.backend=gloo",
            "data.kind=synthetic", "data.num_samples=8", f"run_dir={tmp_path}/run", f"work_dir={tmp_path}/cache"]
     p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]

@@ -88,7 +88,7 @@ def test_paper_configs_name_their_missing_paths():
 
 def test_cli_prints_the_error_and_exits_2(tmp_path):
     env = {**os.environ, "MUJOCO_GL": "egl"}
-    p = subprocess.run([sys.executable, "recipes/finetune/main.py", "init_from=/no/such/ckpt.pt",
+    p = subprocess.run([sys.executable, "-m", "recipes.finetune.main", "init_from=/no/such/ckpt.pt",
                         "finetune.steps=0", f"run_dir={tmp_path}/r"], cwd=ROOT, env=env, capture_output=True,
                        text=True, timeout=120)
     assert p.returncode == 2, p.stderr[-2000:]

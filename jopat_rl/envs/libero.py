@@ -24,7 +24,6 @@ Example (slow: 6-10 s to build):
 
 from __future__ import annotations
 
-import os
 
 from torchrl.envs import Compose, EnvBase, InitTracker, RenameTransform, TransformedEnv
 
@@ -32,7 +31,6 @@ from jopat_rl.keys import PIXELS, STATE
 
 __all__ = ["make_libero_env", "LIBERO_MAX_STEPS", "LIBERO_SUITES", "libero_init_states"]
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 LIBERO_MAX_STEPS = {
     "libero_spatial": 220,
@@ -72,6 +70,9 @@ def make_libero_env(task_suite: str = "libero_spatial", task_id: int = 0, *, ima
     ``"fixed"`` always uses ``init_state_id``, ``"random"`` samples them.
     Extra keyword arguments go to ``LiberoEnv``.
     """
+    from jopat_rl.envs.rendering import default_headless_gl
+
+    default_headless_gl()  # robosuite picks its GL backend when it is imported
     from torchrl.envs import LiberoEnv
 
     suite = _suite(task_suite)

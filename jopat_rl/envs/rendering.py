@@ -5,8 +5,9 @@ shadows, reflections and multi-sample anti-aliasing. :func:`make_renderer` turns
 three off by default (``fast=True``), which is a 5-15x speed-up; pass ``fast=False``
 to keep MuJoCo's defaults (nicer pictures, e.g. for figures).
 
-Headless machines need ``MUJOCO_GL=egl`` (or ``osmesa``) in the environment *before*
-``mujoco`` is imported.
+Headless machines need an offscreen GL backend (``MUJOCO_GL=egl`` or ``osmesa``). Importing a
+jopat-rl module never touches ``MUJOCO_GL``; :func:`default_headless_gl`, called when an env or a
+renderer is built, picks EGL only when ``MUJOCO_GL`` is unset and there is no display.
 
 Example:
     >>> import os; os.environ.setdefault("MUJOCO_GL", "egl")  # doctest: +SKIP
@@ -22,6 +23,8 @@ Example:
 
 from __future__ import annotations
 
+import os
+import sys
 from dataclasses import dataclass
 
 import mujoco
@@ -63,12 +66,30 @@ def apply_fast_settings(model: mujoco.MjModel, scene: mujoco.MjvScene | None = N
         scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(settings.reflections)
 
 
+def default_headless_gl() -> None:
+    """Use EGL when ``MUJOCO_GL`` is unset and there is no display (MuJoCo would pick GLFW, which
+    cannot open a context headless). A ``MUJOCO_GL`` the user set, or a machine with a display, is
+    left alone. MuJoCo binds its GL context class when it is imported, so if that bound the default
+    (GLFW), the EGL class is bound in its place; sub-processes inherit ``MUJOCO_GL``."""
+    if os.environ.get("MUJOCO_GL") or os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        return
+    if not sys.platform.startswith("linux"):
+        return
+    os.environ["MUJOCO_GL"] = "egl"
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    from mujoco import gl_context
+    from mujoco.egl import GLContext
+
+    gl_context.GLContext = GLContext
+
+
 def make_renderer(model: mujoco.MjModel, height: int, width: int, fast: bool | RenderSettings = True
                   ) -> mujoco.Renderer:
     """Create a ``mujoco.Renderer`` of ``height x width``, with fast settings unless ``fast=False``.
 
     The model's offscreen buffer is enlarged if needed, so any size works.
     """
+    default_headless_gl()
     settings = fast if isinstance(fast, RenderSettings) else (RenderSettings() if fast else None)
     model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), int(width))
     model.vis.global_.offheight = max(int(model.vis.global_.offheight), int(height))

@@ -34,21 +34,18 @@ from typing import Callable, Literal, Sequence
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from jopat_rl.envs.rendering import close_renderer, make_renderer
 from jopat_rl.envs.so101 import import_so101
+from jopat_rl.envs.specs import done_spec, image_hw, pixels_spec, reset_flags, reward_spec, step_flags, success_spec
 from jopat_rl.keys import PIXELS, STATE, SUCCESS
 
 __all__ = ["SO101RobotEnv", "SimSO101Robot", "SO101Kinematics", "JOINT_NAMES"]
 
 JOINT_NAMES = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")
 _ARM = JOINT_NAMES[:5]
-
-
-def _hw(image_size) -> tuple[int, int]:
-    return (image_size, image_size) if isinstance(image_size, int) else (int(image_size[0]), int(image_size[1]))
 
 
 class SO101Kinematics:
@@ -96,7 +93,7 @@ class SimSO101Robot:
     def __init__(self, image_size: int | Sequence[int] = 224, control_dt: float = 0.1, camera: str = "front",
                  seed: int = 0, fast_render: bool = True):
         pkg = import_so101()
-        self.height, self.width = _hw(image_size)
+        self.height, self.width = image_hw(image_size)
         self.camera = camera
         self._sim = pkg.SO101PickPlaceGymEnv(seed=seed, control_dt=control_dt, random_block_position=True)
         self._fast_render = fast_render
@@ -206,7 +203,7 @@ class SO101RobotEnv(EnvBase):
         if action_mode not in ("joint", "ee_delta"):
             raise ValueError(f"action_mode must be 'joint' or 'ee_delta', got {action_mode!r}")
         self.robot, self.action_mode, self.camera = robot, action_mode, camera
-        self.height, self.width = _hw(image_size)
+        self.height, self.width = image_hw(image_size)
         self.max_steps, self.success_fn, self.reset_fn = int(max_steps), success_fn, reset_fn
         self.fps, self.action_scale = fps, float(action_scale)
         self.kinematics = SO101Kinematics()
@@ -221,9 +218,9 @@ class SO101RobotEnv(EnvBase):
     def _make_specs(self) -> None:
         f32 = dict(dtype=torch.float32, device=self.device)
         self.observation_spec = Composite(
-            {PIXELS: Bounded(0, 255, shape=(3, self.height, self.width), dtype=torch.uint8, device=self.device),
+            {PIXELS: pixels_spec(self.height, self.width, self.device),
              STATE: Unbounded(shape=(6,), **f32),
-             SUCCESS: Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)}, device=self.device)
+             SUCCESS: success_spec(self.device)}, device=self.device)
         if self.action_mode == "joint":
             rng = self.kinematics.joint_range_deg
             low = torch.tensor([*rng[:, 0], 0.0], dtype=torch.float32)
@@ -231,10 +228,8 @@ class SO101RobotEnv(EnvBase):
             self.action_spec = Bounded(low, high, shape=(6,), **f32)
         else:
             self.action_spec = Bounded(torch.tensor([-1.0, -1.0, -1.0, 0.0]), torch.ones(4), shape=(4,), **f32)
-        self.reward_spec = Unbounded(shape=(1,), **f32)
-        flag = Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)
-        self.done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(),
-                                   device=self.device)
+        self.reward_spec = reward_spec(self.device)
+        self.done_spec = done_spec(self.device)
 
     def _read(self) -> tuple[dict, dict]:
         import cv2
@@ -261,8 +256,7 @@ class SO101RobotEnv(EnvBase):
             self.reset_fn(self.robot)
         self._steps, self._last_t = 0, None
         out, _ = self._read()
-        flag = torch.zeros(1, dtype=torch.bool, device=self.device)
-        out.update(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone())
+        out.update(reset_flags(self.device))
         return TensorDict(out, batch_size=[], device=self.device)
 
     def joint_targets(self, action: np.ndarray) -> np.ndarray:
@@ -293,9 +287,7 @@ class SO101RobotEnv(EnvBase):
         terminated = bool(out[SUCCESS].item())
         truncated = not terminated and self._steps >= self.max_steps
         out.update(reward=torch.tensor([float(terminated)], device=self.device),
-                   done=torch.tensor([terminated or truncated], device=self.device),
-                   terminated=torch.tensor([terminated], device=self.device),
-                   truncated=torch.tensor([truncated], device=self.device))
+                   **step_flags(terminated, truncated, self.device))
         return TensorDict(out, batch_size=[], device=self.device)
 
     def _set_seed(self, seed: int | None) -> None:

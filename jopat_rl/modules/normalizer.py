@@ -20,7 +20,6 @@ class Normalizer(nn.Module):
         self.eps = eps
         self.register_buffer("loc", torch.zeros(dim))
         self.register_buffer("scale", torch.ones(dim))
-        self.register_buffer("fitted", torch.zeros((), dtype=torch.bool))
 
     @torch.no_grad()
     def set_stats(self, minimum: torch.Tensor, maximum: torch.Tensor) -> Normalizer:
@@ -37,7 +36,6 @@ class Normalizer(nn.Module):
         # Constant dimensions keep scale 1 so they map to 0 instead of exploding.
         half = (maximum - minimum) / 2
         self.scale.copy_(torch.where(half > self.eps, half, torch.ones_like(half)))
-        self.fitted.fill_(True)
         return self
 
     def fit(self, data: torch.Tensor) -> Normalizer:

@@ -11,7 +11,7 @@ One concept per module:
 * :mod:`.trainer`      the loop (:func:`train`)
 """
 
-from jopat_rl.training.checkpoint import CheckpointManager, atomic_torch_save, load_world_model
+from jopat_rl.training.checkpoint import CheckpointManager, load_world_model
 from jopat_rl.training.distributed import DistInfo, LossWrapper, cleanup_distributed, init_distributed, wrap_ddp
 from jopat_rl.training.ema import EMA, ema_decay_at
 from jopat_rl.training.schedules import lr_multiplier, make_lr_schedule
@@ -19,7 +19,7 @@ from jopat_rl.training.seeding import get_rng_state, seed_everything, set_rng_st
 from jopat_rl.training.trainer import TrainConfig, TrainResult, train
 
 __all__ = [
-    "CheckpointManager", "atomic_torch_save", "load_world_model",
+    "CheckpointManager", "load_world_model",
     "DistInfo", "LossWrapper", "cleanup_distributed", "init_distributed", "wrap_ddp",
     "EMA", "ema_decay_at", "lr_multiplier", "make_lr_schedule",
     "get_rng_state", "seed_everything", "set_rng_state",

@@ -32,55 +32,29 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 from pathlib import Path
 
 import torch
 from torch import nn
 
+from jopat_rl.atomic import atomic_torch_save
 from jopat_rl.checkpoint_io import check_config, load_state_strictly, read_checkpoint
 from jopat_rl.config import JOPATConfig
+from jopat_rl.training.distributed import unwrap_model
 from jopat_rl.training.seeding import get_rng_state, set_rng_state
 
-__all__ = ["CheckpointManager", "load_world_model", "atomic_torch_save"]
+__all__ = ["CheckpointManager", "load_world_model"]
 
 _NAME = re.compile(r"^ckpt_(\d{8})\.pt$")
 _FROZEN_PREFIX = "target_encoder."
 
 
-def _unwrap(model: nn.Module) -> nn.Module:
-    return model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
-
-
 def _model_state(model: nn.Module) -> dict:
-    return {k: v for k, v in _unwrap(model).state_dict().items() if not k.startswith(_FROZEN_PREFIX)}
+    return {k: v for k, v in unwrap_model(model).state_dict().items() if not k.startswith(_FROZEN_PREFIX)}
 
 
 def _load_model_state(model: nn.Module, state: dict, where: str) -> None:
-    load_state_strictly(_unwrap(model), state, where, ignore_prefix=_FROZEN_PREFIX)
-
-
-def atomic_torch_save(payload, path: str | os.PathLike) -> Path:
-    """``torch.save`` to a temp file in the target folder, fsync, then ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        try:  # make the rename itself durable
-            dfd = os.open(path.parent, os.O_RDONLY)
-            os.fsync(dfd)
-            os.close(dfd)
-        except OSError:
-            pass
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    return path
+    load_state_strictly(unwrap_model(model), state, where, ignore_prefix=_FROZEN_PREFIX)
 
 
 class CheckpointManager:
@@ -104,7 +78,7 @@ class CheckpointManager:
 
     def save(self, step: int, model: nn.Module, optimizer: torch.optim.Optimizer | None = None,
              lr_schedule=None, ema=None, recipe_config: dict | None = None, extra: dict | None = None) -> Path:
-        base = _unwrap(model)
+        base = unwrap_model(model)
         payload = {
             "step": int(step),
             "config": base.cfg.to_dict() if hasattr(base, "cfg") else None,
@@ -140,7 +114,7 @@ class CheckpointManager:
             raise FileNotFoundError(f"no checkpoint to resume from in {self.directory}")
         payload = read_checkpoint(path)
         if model is not None:
-            base = _unwrap(model)
+            base = unwrap_model(model)
             if hasattr(base, "cfg"):
                 check_config(payload.get("config"), base.cfg.to_dict(), f"checkpoint {path}")
             _load_model_state(model, payload["model"], str(path))

@@ -1,6 +1,6 @@
 """Data-parallel training with ``torchrun`` + ``DistributedDataParallel`` (NCCL on GPUs, gloo on CPUs).
 
-``torchrun --nproc_per_node=2 recipes/pretrain/main.py ...`` sets ``RANK``, ``WORLD_SIZE``,
+``torchrun --nproc_per_node=2 -m recipes.pretrain.main ...`` sets ``RANK``, ``WORLD_SIZE``,
 ``LOCAL_RANK`` and the rendezvous variables; :func:`init_distributed` reads them and starts the
 process group (``backend="auto"``: NCCL if CUDA is available, else gloo, so the same recipe
 runs as 2 CPU processes). Without those variables it is a no-op and the run is single-process.
@@ -27,8 +27,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-__all__ = ["DistInfo", "init_distributed", "cleanup_distributed", "LossWrapper", "wrap_ddp", "all_reduce_mean",
-           "broadcast_object"]
+__all__ = ["DistInfo", "init_distributed", "cleanup_distributed", "LossWrapper", "wrap_ddp", "all_reduce_mean"]
 
 
 @dataclass(frozen=True)
@@ -106,9 +105,6 @@ def all_reduce_mean(values: dict[str, float], info: DistInfo) -> dict[str, float
     return dict(zip(names, t.cpu().tolist()))
 
 
-def broadcast_object(obj, info: DistInfo, src: int = 0):
-    if not info.enabled:
-        return obj
-    box = [obj]
-    dist.broadcast_object_list(box, src=src)
-    return box[0]
+def unwrap_model(model: nn.Module) -> nn.Module:
+    """The module inside a ``DistributedDataParallel`` wrapper (or ``model`` itself)."""
+    return model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model

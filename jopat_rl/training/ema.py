@@ -37,6 +37,8 @@ import copy
 import torch
 from torch import nn
 
+from jopat_rl.training.distributed import unwrap_model
+
 __all__ = ["EMA", "ema_decay_at"]
 
 
@@ -57,7 +59,7 @@ class EMA(nn.Module):
         super().__init__()
         if not 0.0 <= decay < 1.0:
             raise ValueError(f"ema decay must lie in [0, 1), got {decay}")
-        model = _unwrap(model)
+        model = unwrap_model(model)
         self.decay = float(decay)
         self.module = copy.deepcopy(model).eval()
         self.module.requires_grad_(False)
@@ -69,7 +71,7 @@ class EMA(nn.Module):
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
-        model = _unwrap(model)
+        model = unwrap_model(model)
         d = ema_decay_at(self.num_updates, self.decay)
         ema_params = dict(self.module.named_parameters())
         for name, p in model.named_parameters():
@@ -86,12 +88,8 @@ class EMA(nn.Module):
     @torch.no_grad()
     def copy_from(self, model: nn.Module) -> None:
         """Reset the average to ``model``'s current weights (e.g. after loading a pretrained model)."""
-        self.module.load_state_dict(_unwrap(model).state_dict())
+        self.module.load_state_dict(unwrap_model(model).state_dict())
         self._num_updates.zero_()
 
     def forward(self, *args, **kwargs):
         return self.module(*args, **kwargs)
-
-
-def _unwrap(model: nn.Module) -> nn.Module:
-    return model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model

@@ -1,8 +1,8 @@
 # Ablation under one data and compute budget (paper Table 3 / Table 6 spirit):
 # every variant gets the same demos, the same action-free videos, the same pretraining and
 # finetuning steps and batch sizes, and the same held-out evaluation seeds.
-#   python recipes/ablate/main.py                                    # the five variants
-#   python recipes/ablate/main.py variants=[joint] arms=[scratch,pretrained] data.num_demos=10   # pretrain vs scratch
+#   python -m recipes.ablate.main                                    # the five variants
+#   python -m recipes.ablate.main variants=[joint] arms=[scratch,pretrained] data.num_demos=10   # pretrain vs scratch
 run_dir: runs/ablate
 work_dir: runs/cache
 seed: 0

@@ -1,16 +1,13 @@
 """Train and evaluate the JOPAT variants (and/or pretrained vs scratch) under one budget; write the table.
 
-    python recipes/ablate/main.py
-    python recipes/ablate/main.py variants=[joint] arms=[scratch,pretrained] data.num_demos=10
+    python -m recipes.ablate.main
+    python -m recipes.ablate.main variants=[joint] arms=[scratch,pretrained] data.num_demos=10
 """
 
 from __future__ import annotations
 
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from recipes.common.cli import bootstrap, run_or_exit, translate_argv  # noqa: E402
 
 bootstrap()

@@ -1,19 +1,17 @@
-"""Command-line glue: repo root on ``sys.path``, ``--smoke`` -> the recipe's ``smoke.yaml``, and a
-clean one-screen error (exit status 2) for a wrong config value or data path."""
+"""Command-line glue: ``--smoke`` -> the recipe's ``smoke.yaml``, and a clean one-screen error
+(exit status 2) for a wrong config value or data path.
+
+Recipes run as modules from the repository root (``python -m recipes.quickstart.main``), so they
+import this checkout's ``jopat_rl`` and ``recipes`` without touching ``sys.path``."""
 
 from __future__ import annotations
 
 import os
 import sys
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def bootstrap() -> None:
-    """Make ``python recipes/<name>/main.py`` import this checkout's ``jopat_rl`` and ``recipes``."""
-    if str(ROOT) not in sys.path:
-        sys.path.insert(0, str(ROOT))
+    """Process-wide settings of a recipe run: headless MuJoCo rendering unless the user chose a backend."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 

@@ -1,6 +1,6 @@
 # Evaluate a checkpoint with jopat_rl.evaluation.evaluate and write the paper-style table.
-#   python recipes/evaluate/main.py checkpoint=runs/quickstart/finetune/model_ema.pt
-#   python recipes/evaluate/main.py --config-name=libero checkpoint=...     # 50 init states per task (GPU work)
+#   python -m recipes.evaluate.main checkpoint=runs/quickstart/finetune/model_ema.pt
+#   python -m recipes.evaluate.main --config-name=libero checkpoint=...     # 50 init states per task (GPU work)
 run_dir: runs/evaluate
 seed: 0
 logger: csv

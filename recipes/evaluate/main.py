@@ -1,14 +1,11 @@
 """Evaluate a JOPAT checkpoint on Meta-World, LIBERO (50 init states per task) or SO-101 sim.
 
-    python recipes/evaluate/main.py checkpoint=runs/quickstart/finetune/model_ema.pt
+    python -m recipes.evaluate.main checkpoint=runs/quickstart/finetune/model_ema.pt
 """
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from recipes.common.cli import bootstrap, run_or_exit, translate_argv  # noqa: E402
 
 bootstrap()

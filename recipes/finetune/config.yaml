@@ -1,7 +1,7 @@
 # Finetune on demonstrations with all branches, optionally mixed with action-free video,
 # starting from a pretrained checkpoint (init_from; null trains from scratch).
-#   python recipes/finetune/main.py init_from=runs/pretrain/model_ema.pt
-#   python recipes/finetune/main.py --config-name=paper_libero init_from=... data.root=...   # GPU work
+#   python -m recipes.finetune.main init_from=runs/pretrain/model_ema.pt
+#   python -m recipes.finetune.main --config-name=paper_libero init_from=... data.root=...   # GPU work
 run_dir: runs/finetune
 work_dir: runs/cache
 seed: 0

@@ -1,15 +1,12 @@
 """Finetune JOPAT on demonstrations (all branches), from a pretrained checkpoint or from scratch.
 
-    python recipes/finetune/main.py init_from=runs/pretrain/model_ema.pt
-    python recipes/finetune/main.py --smoke
+    python -m recipes.finetune.main init_from=runs/pretrain/model_ema.pt
+    python -m recipes.finetune.main --smoke
 """
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from recipes.common.cli import bootstrap, run_or_exit, translate_argv  # noqa: E402
 
 bootstrap()

@@ -1,9 +1,9 @@
 # Paper-scale per-suite finetuning (GPU work): 10k steps, global batch 72, cosine LR 1e-4 after
 # 1000 warmup steps, AdamW wd 1e-6, from the LIBERO-90 pretrained checkpoint.
-#   torchrun --nproc_per_node=8 recipes/finetune/main.py --config-name=paper_libero \
+#   torchrun --nproc_per_node=8 -m recipes.finetune.main --config-name=paper_libero \
 #       init_from=runs/pretrain_libero90/model_ema.pt data.root=/data/libero_10_lerobot \
 #       model.latent_encoder_path=/models/sdxl-vae
-# then: python recipes/evaluate/main.py --config-name=libero checkpoint=runs/finetune_libero/model_ema.pt
+# then: python -m recipes.evaluate.main --config-name=libero checkpoint=runs/finetune_libero/model_ema.pt
 defaults:
   - config
   - _self_

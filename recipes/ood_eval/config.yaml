@@ -1,5 +1,5 @@
 # OOD evaluation (paper Table 7 layout: rows = tasks, columns = variants / checkpoints compared).
-#   python recipes/ood_eval/main.py --config recipes/ood_eval/config.yaml [--out runs/ood_eval]
+#   python -m recipes.ood_eval.main --config recipes/ood_eval/config.yaml [--out runs/ood_eval]
 env: metaworld            # metaworld | libero
 tasks: [reach-v3, push-v3, button-press-v3]
 episodes: 4               # per task, variant, policy and seed

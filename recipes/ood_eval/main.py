@@ -1,7 +1,7 @@
 """OOD evaluation: a policy under each perturbation, written as the paper's Table 7 (rows = tasks).
 
-    python recipes/ood_eval/main.py --config recipes/ood_eval/config.yaml --out runs/ood_eval
-    python recipes/ood_eval/main.py --policies jopat=runs/train/model.pt expert=expert --episodes 10
+    python -m recipes.ood_eval.main --config recipes/ood_eval/config.yaml --out runs/ood_eval
+    python -m recipes.ood_eval.main --policies jopat=runs/train/model.pt expert=expert --episodes 10
 
 Every (policy, variant, task, seed) runs through :func:`jopat_rl.evaluation.evaluate` on
 ``make_metaworld_env(..., perturbations=parse_perturbations(spec))`` (or, with ``env: libero``,

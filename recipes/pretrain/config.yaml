@@ -1,7 +1,7 @@
 # Action-free video pretraining: action branch masked; latent, track and visibility losses only.
-#   python recipes/pretrain/main.py                                     # Meta-World videos, CPU
-#   torchrun --nproc_per_node=2 recipes/pretrain/main.py ddp.backend=gloo   # 2 CPU processes (DDP)
-#   python recipes/pretrain/main.py --config-name=paper_libero90 data.root=/data/libero90   # GPU work
+#   python -m recipes.pretrain.main                                     # Meta-World videos, CPU
+#   torchrun --nproc_per_node=2 -m recipes.pretrain.main ddp.backend=gloo   # 2 CPU processes (DDP)
+#   python -m recipes.pretrain.main --config-name=paper_libero90 data.root=/data/libero90   # GPU work
 run_dir: runs/pretrain
 work_dir: runs/cache
 seed: 0

@@ -1,16 +1,13 @@
 """Pretrain JOPAT on action-free video (action branch masked): ``run_dir/model_ema.pt`` + checkpoints.
 
-    python recipes/pretrain/main.py [key=value ...]
-    python recipes/pretrain/main.py --smoke
-    torchrun --nproc_per_node=2 recipes/pretrain/main.py --smoke ddp.backend=gloo   # DDP on 2 CPU processes
+    python -m recipes.pretrain.main [key=value ...]
+    python -m recipes.pretrain.main --smoke
+    torchrun --nproc_per_node=2 -m recipes.pretrain.main --smoke ddp.backend=gloo   # DDP on 2 CPU processes
 """
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from recipes.common.cli import bootstrap, run_or_exit, translate_argv  # noqa: E402
 
 bootstrap()

@@ -1,7 +1,7 @@
 # Paper-scale pretraining (GPU work, not run on the CPU machine): LIBERO-90 videos as action-free
 # data, 100k steps, global batch 144, constant LR 1e-4 after 1000 warmup steps, AdamW
 # (wd 1e-6, betas 0.9/0.999), the paper preset (224x224, ResNet-18, SDXL VAE latents, 25x25 tracks).
-#   torchrun --nproc_per_node=8 recipes/pretrain/main.py --config-name=paper_libero90 \
+#   torchrun --nproc_per_node=8 -m recipes.pretrain.main --config-name=paper_libero90 \
 #       data.root=/data/libero_90_lerobot model.latent_encoder_path=/models/sdxl-vae \
 #       model.encoder_weights=/models/resnet18.pth
 # 8 GPUs x batch 18 = 144. Tracks: CoTracker3 offline (python -m jopat_rl.data.track_cache) into work_dir/tracks.

@@ -1,18 +1,15 @@
 """JOPAT quickstart: collect -> ground-truth tracks -> pretrain on video -> finetune -> evaluate -> report.
 
-    python recipes/quickstart/main.py                 # default config: 12.3 min from a clean clone on the
+    python -m recipes.quickstart.main                 # default config: 12.3 min from a clean clone on the
                                                       # 2-core CPU (35 min when it is heavily shared)
-    python recipes/quickstart/main.py --smoke         # whole pipeline in about a minute
-    python recipes/quickstart/main.py finetune.steps=3000 eval.episodes=25 run_dir=runs/qs_long
+    python -m recipes.quickstart.main --smoke         # whole pipeline in about a minute
+    python -m recipes.quickstart.main finetune.steps=3000 eval.episodes=25 run_dir=runs/qs_long
 """
 
 from __future__ import annotations
 
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from recipes.common.cli import bootstrap, run_or_exit, translate_argv  # noqa: E402
 
 bootstrap()

@@ -1,0 +1,57 @@
+"""The spec and reset pieces every jopat-rl env shares (one key layout, :mod:`jopat_rl.keys`).
+
+Each env builds its observation spec from :func:`pixels_spec` and :func:`success_spec`, its
+``done`` / ``terminated`` / ``truncated`` from :func:`done_spec`, and starts every episode with
+:func:`reset_flags`, so the three simulators and the real-robot wrapper cannot drift apart.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+
+__all__ = ["image_hw", "pixels_spec", "success_spec", "reward_spec", "done_spec", "reset_flags", "step_flags"]
+
+
+def image_hw(image_size: int | Sequence[int]) -> tuple[int, int]:
+    """``(H, W)`` of an ``int`` (square) or ``(H, W)`` image size."""
+    if isinstance(image_size, int):
+        return image_size, image_size
+    h, w = image_size
+    return int(h), int(w)
+
+
+def pixels_spec(height: int, width: int, device) -> Bounded:
+    """``"pixels"``: uint8 ``[3, H, W]``."""
+    return Bounded(0, 255, shape=(3, height, width), dtype=torch.uint8, device=device)
+
+
+def success_spec(device) -> Categorical:
+    """``"success"``: bool ``[1]``."""
+    return Categorical(2, shape=(1,), dtype=torch.bool, device=device)
+
+
+def reward_spec(device) -> Unbounded:
+    return Unbounded(shape=(1,), dtype=torch.float32, device=device)
+
+
+def done_spec(device) -> Composite:
+    """``done``, ``terminated`` and ``truncated``, each bool ``[1]``."""
+    flag = Categorical(2, shape=(1,), dtype=torch.bool, device=device)
+    return Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), device=device)
+
+
+def reset_flags(device) -> dict[str, torch.Tensor]:
+    """The three done flags of a fresh episode (all False)."""
+    return step_flags(False, False, device)
+
+
+def step_flags(terminated: bool, truncated: bool, device) -> dict[str, torch.Tensor]:
+    """``done = terminated or truncated``, each as bool ``[1]``."""
+    return {
+        "done": torch.tensor([terminated or truncated], device=device),
+        "terminated": torch.tensor([terminated], device=device),
+        "truncated": torch.tensor([truncated], device=device),
+    }
