@@ -138,7 +138,7 @@ def test_widen_init_range_bounds_and_expert_still_works():
     base_xy = plain.reset()["state"][4:6].numpy()
     plain.close()
     env = make_metaworld_env("push-v3", seed=0, pixels=False, layout=2, perturbations=[WidenInitRange(margin=0.05)])
-    w = env.perturbations.items[0]  # the env's own copy
+    w = env.perturbations.states[0]  # the env's runtime state (the config object is not written to)
     offs = []
     for _ in range(4):
         xy = env.reset()["state"][4:6].numpy()

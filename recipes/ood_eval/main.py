@@ -5,7 +5,7 @@
 
 Every (policy, variant, task, seed) runs through :func:`jopat_rl.evaluation.evaluate` on
 ``make_metaworld_env(..., perturbations=parse_perturbations(spec))`` (or, with ``env: libero``,
-:func:`jopat_rl.envs.perturbations_libero.make_libero_ood_env`). Simulator faults end their
+:func:`jopat_rl.envs.perturbations.libero.make_libero_ood_env`). Simulator faults end their
 episode as a failure and are counted (``FaultGuard``). Outputs under ``--out``: ``table.md``
 (one Table-7-style table per policy with the variants as columns, and, with several policies,
 one per variant with the policies as columns), ``results.json`` (every episode) and the
@@ -76,7 +76,7 @@ def run(cfg: dict) -> dict:
         for vname, vspec in variants.items():
             t0 = time.perf_counter()
             if cfg.get("env", "metaworld") == "libero":
-                from jopat_rl.envs.perturbations_libero import make_libero_ood_env
+                from jopat_rl.envs.perturbations.libero import make_libero_ood_env
 
                 suite = cfg.get("libero", {}).get("suite", "libero_10")
 
