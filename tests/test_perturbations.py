@@ -12,7 +12,8 @@ import torch  # noqa: E402
 
 from jopat_rl.envs.metaworld import make_metaworld_env  # noqa: E402
 from jopat_rl.envs.perturbations import (  # noqa: E402
-    CameraJitter, InsertBody, Perturbation, WidenInitRange, make_perturbation, parse_perturbations)
+    CameraJitter, InsertBody, Lighting, Perturbation, Recolour, WidenInitRange, make_perturbation,
+    parse_perturbations)
 from jopat_rl.experts import make_metaworld_expert  # noqa: E402
 from jopat_rl.tracks.sim_ground_truth import Anchors, SimGroundTruthTracker  # noqa: E402
 
@@ -131,6 +132,35 @@ def test_seeded_composable_and_physics_neutral():
     # visual-only perturbations do not change the dynamics: identical states and actions
     torch.testing.assert_close(a["next", "state"], plain["next", "state"])
     torch.testing.assert_close(a["action"], plain["action"])
+
+
+def test_one_config_object_serves_several_envs():
+    """Envs sharing config objects keep their own runtime state (nominal camera pose, lights,
+    colours, last offset): interleaved resets give the same frames as separate config objects."""
+
+    def configs():
+        return [CameraJitter(pos=0.05, rot_deg=4.0), Lighting(), Recolour(), WidenInitRange(margin=0.05)]
+
+    def envs(per_env_configs):
+        return [make_metaworld_env("push-v3", seed=s, image_size=32, layout=0, perturbations=c)
+                for s, c in zip((0, 1), per_env_configs)]
+
+    shared = configs()
+    together, apart = envs([shared, shared]), envs([configs(), configs()])
+    try:
+        assert together[0].perturbations.items[0] is together[1].perturbations.items[0]
+        assert together[0].perturbations.states[0] is not together[1].perturbations.states[0]
+        for _ in range(3):  # interleaved: each reset of one env happens between two of the other
+            frames = []
+            for a, b in zip(together, apart):
+                frames.append(a.reset()["pixels"])
+                assert torch.equal(frames[-1], b.reset()["pixels"]), "a shared config object shared runtime state"
+                assert a.perturbations.states[3].last_offset == b.perturbations.states[3].last_offset
+            assert not torch.equal(*frames), "seeds 0 and 1 draw different perturbations"
+        assert shared == configs(), "the envs do not write to their config objects"
+    finally:
+        for env in together + apart:
+            env.close()
 
 
 def test_widen_init_range_bounds_and_expert_still_works():
