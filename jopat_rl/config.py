@@ -49,7 +49,7 @@ class JOPATConfig:
 
     # --- model ---------------------------------------------------------------------------
     # "resnet18" (paper, torchvision) or "cnn", a 4-layer GroupNorm CNN that the tiny preset
-    # uses because ResNet-18 backward dominates a 2-core CPU step (0.6 s for 16 frames at 64x64).
+    # uses because ResNet-18 backward dominates a CPU training step (docs/performance.md).
     encoder_backbone: str = "resnet18"
     encoder_weights: str | None = None  # local file with torchvision ResNet-18 ImageNet weights
     latent_encoder: str = "pooled_pixels"  # or "sdxl_vae" (needs latent_encoder_path)

@@ -2,7 +2,7 @@
 
 The software (llvmlite / Mesa) renderer used on CPU-only machines is dominated by
 shadows, reflections and multi-sample anti-aliasing. :func:`make_renderer` turns all
-three off by default (``fast=True``), which is a 5-15x speed-up; pass ``fast=False``
+three off by default (``fast=True``; the speed-up is in ``docs/performance.md``); pass ``fast=False``
 to keep MuJoCo's defaults (nicer pictures, e.g. for figures).
 
 Headless machines need an offscreen GL backend (``MUJOCO_GL=egl`` or ``osmesa``). Importing a

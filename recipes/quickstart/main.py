@@ -1,7 +1,6 @@
 """JOPAT quickstart: collect -> ground-truth tracks -> pretrain on video -> finetune -> evaluate -> report.
 
-    python -m recipes.quickstart.main                 # default config: 12.3 min from a clean clone on the
-                                                      # 2-core CPU (35 min when it is heavily shared)
+    python -m recipes.quickstart.main                 # default config (wall times: docs/results.md)
     python -m recipes.quickstart.main --smoke         # whole pipeline in about a minute
     python -m recipes.quickstart.main finetune.steps=3000 eval.episodes=25 run_dir=runs/qs_long
 """
