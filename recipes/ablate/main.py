@@ -8,20 +8,18 @@ from __future__ import annotations
 
 import time
 
-from recipes.common.cli import bootstrap, run_or_exit, translate_argv  # noqa: E402
+from torchrl._utils import timeit
 
-bootstrap()
-import hydra  # noqa: E402
-from torchrl._utils import timeit  # noqa: E402
+from recipes.common import cli
 
 
 def run(cfg) -> dict:
     from omegaconf import OmegaConf
 
     from jopat_rl.loggers import make_logger
-    from recipes.common.report import ablation_table, plot_loss_curves, success_table, write_json
     from recipes.ablate import utils
     from recipes.common import stages
+    from recipes.common.report import ablation_table, plot_loss_curves, success_table, write_json
 
     utils.validate(cfg)
     t0 = time.perf_counter()
@@ -80,11 +78,5 @@ def run(cfg) -> dict:
     return out
 
 
-@hydra.main(config_path=".", config_name="config", version_base=None)
-def main(cfg) -> None:
-    run_or_exit(run, cfg)
-
-
 if __name__ == "__main__":
-    translate_argv()
-    main()
+    cli.main(run, __file__)

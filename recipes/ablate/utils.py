@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from jopat_rl.config import VARIANTS
-from recipes.common.recipe_config import Checker
 from recipes.common import checks, stages
+from recipes.common.recipe_config import Checker
 
 ARMS = ("pretrained", "scratch")
 

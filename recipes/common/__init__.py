@@ -1,5 +1,8 @@
-"""Helpers every recipe's ``main.py`` uses: command-line bootstrap, config checks, stage runners.
+"""Glue every recipe's ``main.py`` shares; the package (``jopat_rl``) never imports it.
 
-Shared *builders* live in the package (:mod:`recipes.common.builders`); this folder only holds
-glue that is specific to the recipe command lines.
+* :mod:`.cli`           the command line: Hydra, ``--smoke``, one-screen config errors;
+* :mod:`.recipe_config` and :mod:`.checks`: every config check, before any long work starts;
+* :mod:`.builders`      ``make_*`` builders: data, model, evaluation envs, policy;
+* :mod:`.stages`        the stages the recipes chain: data, pretraining, finetuning, evaluation;
+* :mod:`.report`        run-directory artefacts: metrics.json, plots, tables, track overlay, video.
 """

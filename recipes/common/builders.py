@@ -114,8 +114,8 @@ def make_metaworld_data(*, task: str | None, num_demos: int, video_tasks: Sequen
     """Roll out, track (ground truth) and buffer demonstrations of ``task`` and action-free videos
     of ``video_tasks``. Track caches under ``work_dir/tracks`` are reused by later runs."""
     from jopat_rl.data.buffers import FrameStore, samples_from_source, window_buffer
-    from jopat_rl.data.windows import WindowSpec
     from jopat_rl.data.track_cache import TrackCache, extract_tracks
+    from jopat_rl.data.windows import WindowSpec
 
     work_dir = Path(work_dir)
     spec = WindowSpec()
@@ -224,8 +224,8 @@ def evaluate_baselines(task: str, seeds: Sequence[int], episodes: int, max_steps
 def held_out_window(task: str, camera: str, image_size: int, grid_size: int, steps: int, seed: int,
                     work_dir: str | os.PathLike, anchor: int = 10) -> TensorDict:
     """One window (with ground-truth tracks and visibility) of a held-out-seed expert episode."""
-    from jopat_rl.data.windows import WindowSpec, build_window_samples
     from jopat_rl.data.track_cache import TrackCache, extract_tracks
+    from jopat_rl.data.windows import WindowSpec, build_window_samples
 
     src = make_metaworld_source(task, 1, steps, camera, image_size, seed)
     cache = _cache_dir(Path(work_dir) / "tracks", task, 1, steps, camera, image_size, grid_size, seed, 0.0)
@@ -271,8 +271,8 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
     ``work_dir/tracks``. At paper scale, replace LK by CoTracker3 (``jopat_rl.tracks.cotracker``)."""
     from jopat_rl.data.buffers import FrameStore, samples_from_source, window_buffer
     from jopat_rl.data.sources import LeRobotSource, VideoFolderSource
-    from jopat_rl.data.windows import WindowSpec
     from jopat_rl.data.track_cache import TrackCache, extract_tracks
+    from jopat_rl.data.windows import WindowSpec
 
     size = (model_cfg.image_size, model_cfg.image_size)
     if kind == "video_folder":

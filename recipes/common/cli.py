@@ -1,19 +1,15 @@
-"""Command-line glue: ``--smoke`` -> the recipe's ``smoke.yaml``, and a clean one-screen error
-(exit status 2) for a wrong config value or data path.
+"""Command-line glue shared by every recipe: ``--smoke`` -> the recipe's ``smoke.yaml``, Hydra, and a
+clean one-screen error (exit status 2) for a wrong config value or data path.
 
 Recipes run as modules from the repository root (``python -m recipes.quickstart.main``), so they
-import this checkout's ``jopat_rl`` and ``recipes`` without touching ``sys.path``."""
+import this checkout's ``jopat_rl`` and ``recipes`` without touching ``sys.path``. Each recipe's
+``main.py`` defines ``run(cfg)`` and ends with ``cli.main(run, __file__)``.
+"""
 
 from __future__ import annotations
 
-import os
 import sys
-
-
-def bootstrap() -> None:
-    """Process-wide settings of a recipe run: headless MuJoCo rendering unless the user chose a backend."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+from pathlib import Path
 
 
 def translate_argv(argv: list[str] | None = None) -> None:
@@ -33,3 +29,17 @@ def run_or_exit(fn, cfg):
     except RecipeConfigError as err:
         print(f"\n{err}\n", file=sys.stderr)
         sys.exit(2)
+
+
+def main(run, recipe_file: str, config_name: str = "config") -> None:
+    """Run ``run(cfg)`` on the Hydra config of the recipe whose ``main.py`` is ``recipe_file``."""
+    import hydra
+
+    translate_argv()
+    config_dir = str(Path(recipe_file).resolve().parent)
+
+    @hydra.main(config_path=config_dir, config_name=config_name, version_base=None)
+    def _main(cfg) -> None:
+        run_or_exit(run, cfg)
+
+    _main()

@@ -13,8 +13,8 @@ import torch
 from omegaconf import OmegaConf
 from torchrl._utils import timeit
 
-from recipes.common import builders, report
 from jopat_rl.training.distributed import DistInfo
+from recipes.common import builders, report
 from recipes.common.checks import train_config
 
 

@@ -5,20 +5,15 @@
 
 from __future__ import annotations
 
-
-from recipes.common.cli import bootstrap, run_or_exit, translate_argv  # noqa: E402
-
-bootstrap()
-import hydra  # noqa: E402
+from recipes.common import cli
 
 
 def run(cfg) -> dict:
     from omegaconf import OmegaConf
 
     from jopat_rl.evaluation import evaluate
-    from recipes.common import builders
+    from recipes.common import builders, stages
     from recipes.common.report import success_table, write_json
-    from recipes.common import stages
     from recipes.evaluate import utils
 
     utils.validate(cfg)
@@ -50,11 +45,5 @@ def run(cfg) -> dict:
     return out
 
 
-@hydra.main(config_path=".", config_name="config", version_base=None)
-def main(cfg) -> None:
-    run_or_exit(run, cfg)
-
-
 if __name__ == "__main__":
-    translate_argv()
-    main()
+    cli.main(run, __file__)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from recipes.common.recipe_config import Checker
 from recipes.common import checks
+from recipes.common.recipe_config import Checker
 
 
 def validate(cfg) -> None:

@@ -6,11 +6,7 @@
 
 from __future__ import annotations
 
-
-from recipes.common.cli import bootstrap, run_or_exit, translate_argv  # noqa: E402
-
-bootstrap()
-import hydra  # noqa: E402
+from recipes.common import cli
 
 
 def run(cfg) -> dict:
@@ -46,11 +42,5 @@ def run(cfg) -> dict:
         return out
 
 
-@hydra.main(config_path=".", config_name="config", version_base=None)
-def main(cfg) -> None:
-    run_or_exit(run, cfg)
-
-
 if __name__ == "__main__":
-    translate_argv()
-    main()
+    cli.main(run, __file__)

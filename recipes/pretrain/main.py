@@ -7,12 +7,9 @@
 
 from __future__ import annotations
 
+from torchrl._utils import timeit
 
-from recipes.common.cli import bootstrap, run_or_exit, translate_argv  # noqa: E402
-
-bootstrap()
-import hydra  # noqa: E402
-from torchrl._utils import timeit  # noqa: E402
+from recipes.common import cli
 
 
 def run(cfg) -> dict:
@@ -37,11 +34,5 @@ def run(cfg) -> dict:
         return out
 
 
-@hydra.main(config_path=".", config_name="config", version_base=None)
-def main(cfg) -> None:
-    run_or_exit(run, cfg)
-
-
 if __name__ == "__main__":
-    translate_argv()
-    main()
+    cli.main(run, __file__)

@@ -9,11 +9,9 @@ from __future__ import annotations
 
 import time
 
-from recipes.common.cli import bootstrap, run_or_exit, translate_argv  # noqa: E402
+from torchrl._utils import timeit
 
-bootstrap()
-import hydra  # noqa: E402
-from torchrl._utils import timeit  # noqa: E402
+from recipes.common import cli
 
 
 def run(cfg) -> dict:
@@ -68,11 +66,5 @@ def run(cfg) -> dict:
     return metrics
 
 
-@hydra.main(config_path=".", config_name="config", version_base=None)
-def main(cfg) -> None:
-    run_or_exit(run, cfg)
-
-
 if __name__ == "__main__":
-    translate_argv()
-    main()
+    cli.main(run, __file__)

@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from jopat_rl.loggers import make_logger as _make_logger
-from recipes.common.recipe_config import Checker
 from recipes.common import checks, stages
+from recipes.common.recipe_config import Checker
 
 
 def validate(cfg) -> None:
