@@ -102,24 +102,14 @@ class MP4Logger(Logger):
 
     def log_video(self, name: str, video: torch.Tensor, step: int | None = None, **kwargs) -> None:
         """``video``: uint8 ``[..., T, C, H, W]`` (leading dims are concatenated in time)."""
-        import av
+        from jopat_rl.data.video import encode_video
 
         frames = video.reshape(-1, *video.shape[-3:])  # [T, C, H, W]
         frames = frames.permute(0, 2, 3, 1).contiguous().to(torch.uint8).cpu().numpy()
         if frames.shape[-1] == 1:
             frames = frames.repeat(3, axis=-1)
-        h, w = frames.shape[1:3]
         path = self.experiment / f"{name.replace('/', '_')}.mp4"
-        with av.open(str(path), mode="w") as container:
-            stream = container.add_stream("libx264", rate=self.fps)
-            stream.width, stream.height = w - w % 2, h - h % 2  # yuv420p needs even sizes
-            stream.pix_fmt = "yuv420p"
-            for frame in frames:
-                vf = av.VideoFrame.from_ndarray(frame[: stream.height, : stream.width], format="rgb24")
-                for packet in stream.encode(vf):
-                    container.mux(packet)
-            for packet in stream.encode():
-                container.mux(packet)
+        encode_video(path, frames, self.fps)
         self.files.append(path)
 
     def __repr__(self) -> str:

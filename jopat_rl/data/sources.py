@@ -17,14 +17,10 @@ for why lerobot's own decoders are not used).
 
 Example (a folder with one mp4)::
 
-    >>> import av, numpy as np, tempfile, pathlib
+    >>> import numpy as np, tempfile, pathlib
+    >>> from jopat_rl.data.video import encode_video
     >>> d = pathlib.Path(tempfile.mkdtemp())
-    >>> with av.open(str(d / "a.mp4"), "w") as c:
-    ...     s = c.add_stream("libx264", rate=30); s.width = s.height = 32; s.pix_fmt = "yuv420p"
-    ...     for i in range(30):
-    ...         f = av.VideoFrame.from_ndarray(np.full((32, 32, 3), i * 8, np.uint8), format="rgb24")
-    ...         _ = [c.mux(p) for p in s.encode(f)]
-    ...     _ = [c.mux(p) for p in s.encode()]
+    >>> encode_video(d / "a.mp4", np.stack([np.full((32, 32, 3), i * 8, np.uint8) for i in range(30)]), fps=30)
     >>> ep = VideoFolderSource(d, size=(16, 16), fps=10).load(0)
     >>> tuple(ep.data["pixels"].shape), ep.fps
     ((10, 3, 16, 16), 10.0)

@@ -1,4 +1,4 @@
-"""Video decoding (PyAV), frame-rate resampling and resizing (OpenCV), apart from the sources.
+"""Video decoding and encoding (PyAV), frame-rate resampling and resizing (OpenCV), apart from the sources.
 
 PyAV bundles FFmpeg, so decoding works without the system FFmpeg libraries that torchcodec needs.
 lerobot's own ``pyav`` backend is broken against torchvision 0.29 (``torchvision.io.VideoReader``
@@ -6,15 +6,10 @@ is gone), so :class:`~jopat_rl.data.sources.LeRobotSource` decodes its episodes'
 
 Example (an mp4 of 30 frames at 30 fps, read back at 10 fps and 16x16)::
 
-    >>> import av, numpy as np, tempfile, pathlib
-    >>> d = pathlib.Path(tempfile.mkdtemp())
-    >>> with av.open(str(d / "a.mp4"), "w") as c:
-    ...     s = c.add_stream("libx264", rate=30); s.width = s.height = 32; s.pix_fmt = "yuv420p"
-    ...     for i in range(30):
-    ...         f = av.VideoFrame.from_ndarray(np.full((32, 32, 3), i * 8, np.uint8), format="rgb24")
-    ...         _ = [c.mux(p) for p in s.encode(f)]
-    ...     _ = [c.mux(p) for p in s.encode()]
-    >>> frames, fps = decode_video(d / "a.mp4", fps=10, size=(16, 16))
+    >>> import numpy as np, tempfile, pathlib
+    >>> path = pathlib.Path(tempfile.mkdtemp()) / "a.mp4"
+    >>> encode_video(path, np.stack([np.full((32, 32, 3), i * 8, np.uint8) for i in range(30)]), fps=30)
+    >>> frames, fps = decode_video(path, fps=10, size=(16, 16))
     >>> tuple(frames.shape), fps
     ((10, 3, 16, 16), 10.0)
 """
@@ -28,7 +23,7 @@ import torch
 
 from jopat_rl.data.episode import DataError
 
-__all__ = ["CorruptVideoError", "decode_video", "resize_frames", "resample_indices"]
+__all__ = ["CorruptVideoError", "decode_video", "encode_video", "resize_frames", "resample_indices"]
 
 
 class CorruptVideoError(DataError):
@@ -96,3 +91,20 @@ def decode_video(path: str | os.PathLike, fps: float | None = None, size: tuple[
         out_fps = float(fps)
     arr = resize_frames(arr, size)
     return torch.from_numpy(np.ascontiguousarray(arr.transpose(0, 3, 1, 2))), float(out_fps)
+
+
+def encode_video(path: str | os.PathLike, frames: np.ndarray, fps: float = 30) -> None:
+    """Write uint8 ``[T, H, W, 3]`` frames to an H.264 mp4 (odd sizes are cropped to even, as yuv420p needs)."""
+    import av
+
+    h, w = frames.shape[1:3]
+    with av.open(str(path), mode="w") as container:
+        stream = container.add_stream("libx264", rate=int(round(fps)))
+        stream.width, stream.height = w - w % 2, h - h % 2
+        stream.pix_fmt = "yuv420p"
+        for frame in frames:
+            vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame[: stream.height, : stream.width]), format="rgb24")
+            for packet in stream.encode(vf):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
