@@ -39,6 +39,7 @@ from jopat_rl.data.synthetic import make_synthetic_batch
 from jopat_rl.modules import JOPATWorldModel
 from jopat_rl.objectives import JOPATLoss
 from jopat_rl.summary import denoise_flops, encoder_flops
+from jopat_rl.training import TrainConfig
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from bench_sampling import load_average, machine_info, percentile  # noqa: E402
@@ -74,7 +75,8 @@ def bench_model(preset: str, batch: int, args) -> dict:
     model = model.to(device).train()
     loss_fn = JOPATLoss(model)
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, betas=cfg.adam_betas)
+    tc = TrainConfig.paper_pretrain()  # the paper's AdamW settings; the batch is the benchmark's
+    opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay, betas=tc.betas)
     data = make_synthetic_batch(cfg, batch=batch, seed=0).to(device)
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
     amp = torch.autocast(device, dtype=torch.bfloat16) if args.bf16 else None

@@ -14,15 +14,17 @@ import zipfile
 import torch
 from torch import nn
 
-# Fields that do not change the weights' meaning: training, sampling and file-location settings.
+from jopat_rl.config import REMOVED_FIELDS
+
+# Fields that do not change the weights' meaning: loss weights, sampling and file-location settings.
+# REMOVED_FIELDS (optimisation settings older checkpoints still carry in their config) are ignored
+# as well: they never changed the weights, and JOPATConfig.from_dict drops them.
 NON_ARCHITECTURAL_FIELDS = frozenset(
     {
-        "learning_rate", "weight_decay", "adam_betas", "batch_size_pretrain", "batch_size_finetune",
-        "lr_schedule_pretrain", "lr_schedule_finetune", "warmup_steps", "lambda_action", "lambda_latent",
-        "lambda_track", "lambda_visibility", "num_inference_steps", "executed_prefix", "clip_action",
-        "dropout", "encoder_weights", "latent_encoder_path", "text_encoder_path",
+        "lambda_action", "lambda_latent", "lambda_track", "lambda_visibility", "num_inference_steps",
+        "executed_prefix", "clip_action", "dropout", "encoder_weights", "latent_encoder_path", "text_encoder_path",
     }
-)  # fmt: skip
+) | REMOVED_FIELDS  # fmt: skip
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict:

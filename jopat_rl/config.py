@@ -1,17 +1,28 @@
-"""One dataclass holding every JOPAT hyperparameter, with the paper's values as defaults.
+"""One dataclass holding every JOPAT model hyperparameter, with the paper's values as defaults.
 
-The ``paper`` preset reproduces the hyperparameter table of the paper (appendix,
+The ``paper`` preset reproduces the model rows of the paper's hyperparameter table (appendix,
 ``tab:hyperparams``); ``tiny`` keeps every structural choice but shrinks the sizes so the
 whole model trains on 2 CPU cores. Validation in ``__post_init__`` explains each violated
 constraint instead of letting a shape error surface deep inside the model.
 
+The config is the one source of truth for shapes: the data windows are derived from it with
+:meth:`jopat_rl.data.windows.WindowSpec.from_config`, and :class:`~jopat_rl.objectives.JOPATLoss`
+refuses a batch whose windows disagree with it. Optimisation settings (learning rate, weight
+decay, betas, batch size, LR schedule, warmup) are not model settings: they live in
+:class:`jopat_rl.training.TrainConfig`, whose ``paper_pretrain()`` / ``paper_finetune()`` presets
+hold the paper's values.
+
 Examples:
     >>> from jopat_rl import JOPATConfig
+    >>> from jopat_rl.data.windows import WindowSpec
     >>> cfg = JOPATConfig.paper()
     >>> cfg.num_tokens
     {'action': 19, 'latent': 196, 'track': 250, 'register': 8}
     >>> JOPATConfig.tiny(variant="action_only").has_track
     False
+    >>> spec = WindowSpec.from_config(JOPATConfig.tiny(future_offset=8))
+    >>> spec.future_offset, spec.action_horizon, spec.track_horizon
+    (8, 19, 19)
 """
 
 from __future__ import annotations
@@ -24,6 +35,15 @@ VARIANTS = ("joint", "latent_only", "track_only", "no_visibility", "action_only"
 TASK_CONDITIONING = ("none", "embedding", "text")
 LATENT_ENCODERS = ("pooled_pixels", "sdxl_vae")
 ENCODER_BACKBONES = ("resnet18", "cnn")
+
+# Optimisation settings that JOPATConfig held before they moved to TrainConfig (its presets
+# paper_pretrain / paper_finetune hold the paper's values). Checkpoints written before the move
+# still carry them: from_dict drops them and checkpoint_io ignores them when comparing configs,
+# because they never affected the weights. Any other unknown field is still an error.
+REMOVED_FIELDS = frozenset({
+    "learning_rate", "weight_decay", "adam_betas", "batch_size_pretrain", "batch_size_finetune",
+    "lr_schedule_pretrain", "lr_schedule_finetune", "warmup_steps",
+})
 
 
 @dataclass
@@ -74,15 +94,7 @@ class JOPATConfig:
     prediction_type: str = "epsilon"
     clip_action: float | None = 1.0  # actions live in [-1, 1] after normalisation
 
-    # --- optimisation ------------------------------------------------------------------------
-    learning_rate: float = 1e-4
-    weight_decay: float = 1e-6
-    adam_betas: tuple[float, float] = (0.9, 0.999)
-    batch_size_pretrain: int = 144
-    batch_size_finetune: int = 72
-    lr_schedule_pretrain: str = "constant"
-    lr_schedule_finetune: str = "cosine"
-    warmup_steps: int = 1000
+    # --- loss weights (read by JOPATLoss; optimisation settings live in TrainConfig) ----------
     lambda_action: float = 1.0
     lambda_latent: float = 1.0
     lambda_track: float = 1.0
@@ -91,7 +103,7 @@ class JOPATConfig:
     # ---------------------------------------------------------------------------------------
     @classmethod
     def paper(cls, **overrides) -> JOPATConfig:
-        """The configuration of the paper's hyperparameter table."""
+        """The model rows of the paper's hyperparameter table (optimisation: ``TrainConfig.paper_*``)."""
         return cls(**overrides)
 
     @classmethod
@@ -118,7 +130,14 @@ class JOPATConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> JOPATConfig:
+        """A config from ``to_dict()`` output (e.g. a checkpoint's ``config``).
+
+        Fields in :data:`REMOVED_FIELDS` (optimisation settings that older versions stored in
+        the model config) are dropped: they never changed the weights, and their values now
+        belong to :class:`~jopat_rl.training.TrainConfig`. Any other unknown field is refused.
+        """
         names = {f.name for f in dataclasses.fields(cls)}
+        d = {k: v for k, v in d.items() if k not in REMOVED_FIELDS}
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"JOPATConfig got unknown fields {sorted(unknown)}")
@@ -251,4 +270,4 @@ class JOPATConfig:
                 yield f"{name}={getattr(self, name)} must be >= 0"
 
 
-__all__ = ["JOPATConfig", "VARIANTS"]
+__all__ = ["JOPATConfig", "VARIANTS", "REMOVED_FIELDS"]

@@ -1,6 +1,8 @@
 import pytest
 
 from jopat_rl import VARIANTS, JOPATConfig
+from jopat_rl.config import REMOVED_FIELDS
+from jopat_rl.training import TrainConfig
 
 
 def test_paper_preset_matches_hyperparameter_table():
@@ -11,9 +13,12 @@ def test_paper_preset_matches_hyperparameter_table():
     assert c.track_grid == (25, 25) and c.num_track_points == 625 and c.track_patch == (2, 5, 5)
     assert (c.depth, c.hidden_dim, c.num_heads, c.mlp_ratio, c.num_registers) == (12, 768, 12, 4.0, 8)
     assert (c.beta_schedule, c.num_train_timesteps, c.num_inference_steps) == ("squaredcos_cap_v2", 100, 10)
-    assert (c.learning_rate, c.weight_decay, c.adam_betas) == (1e-4, 1e-6, (0.9, 0.999))
-    assert (c.batch_size_pretrain, c.batch_size_finetune, c.warmup_steps) == (144, 72, 1000)
-    assert (c.lr_schedule_pretrain, c.lr_schedule_finetune) == ("constant", "cosine")
+    # the optimisation rows of the table live in TrainConfig's presets, not in the model config
+    pre, ft = TrainConfig.paper_pretrain(), TrainConfig.paper_finetune()
+    assert (pre.lr, pre.weight_decay, pre.betas) == (1e-4, 1e-6, (0.9, 0.999))
+    assert (ft.lr, ft.weight_decay, ft.betas) == (1e-4, 1e-6, (0.9, 0.999))
+    assert (pre.batch_size, ft.batch_size, pre.warmup_steps, ft.warmup_steps) == (144, 72, 1000, 1000)
+    assert (pre.schedule, ft.schedule) == ("constant", "cosine")
     assert c.lambda_action == c.lambda_latent == c.lambda_track == c.lambda_visibility == 1.0
     assert c.encoder_backbone == "resnet18" and c.state_dim == 0
     # 19 + 1 replicated step = 20 = 10 time patches; 25/5 = 5 -> 10 * 5 * 5 track tokens.
@@ -49,7 +54,7 @@ def test_round_trip_through_dict():
         (dict(num_inference_steps=200), r"num_inference_steps=200"),
         (dict(beta_schedule="linear"), r"only 'squaredcos_cap_v2'"),
         (dict(depth=0.5), r"depth=0.5 must be an integer"),
-        (dict(learning_rate="fast"), r"learning_rate='fast' must be a number"),
+        (dict(mlp_ratio="fast"), r"mlp_ratio='fast' must be a number"),
     ],
 )
 def test_validation_explains_each_violation(overrides, message):
@@ -70,3 +75,64 @@ def test_variants_drop_modalities():
     assert tokens["track_only"]["latent"] == 0 and tokens["track_only"]["track"] > 0
     assert not JOPATConfig.tiny(variant="no_visibility").has_visibility
     assert JOPATConfig.tiny(variant="no_visibility").has_track
+
+
+# ---------------------------------------------------------------- one place for optimisation settings
+OLD_OPTIMISATION = {"learning_rate": 1e-4, "weight_decay": 1e-6, "adam_betas": [0.9, 0.999], "batch_size_pretrain": 144,
+                    "batch_size_finetune": 72, "lr_schedule_pretrain": "constant", "lr_schedule_finetune": "cosine",
+                    "warmup_steps": 1000}
+
+
+def test_optimisation_settings_are_not_model_fields():
+    assert set(OLD_OPTIMISATION) == REMOVED_FIELDS
+    cfg = JOPATConfig.paper()
+    for name in REMOVED_FIELDS:
+        assert not hasattr(cfg, name)
+    with pytest.raises(TypeError, match="learning_rate"):
+        JOPATConfig.tiny(learning_rate=5e-4)
+
+
+def test_train_config_paper_presets_split_the_global_batch():
+    assert TrainConfig.paper_pretrain(world_size=8).batch_size == 18  # 8 x 18 = 144
+    assert TrainConfig.paper_finetune(world_size=8).batch_size == 9  # 8 x 9 = 72
+    tc = TrainConfig.paper_finetune(steps=10_000, ema_decay=0.9999)
+    assert (tc.steps, tc.ema_decay, tc.lr, tc.schedule) == (10_000, 0.9999, 1e-4, "cosine")
+    with pytest.raises(ValueError, match="global batch 72 cannot be split over world_size=5"):
+        TrainConfig.paper_finetune(world_size=5)
+    with pytest.raises(ValueError, match=r"batch_size=0 must be an integer >= 1"):
+        TrainConfig(batch_size=0).validate()
+
+
+def test_old_config_dicts_drop_the_removed_optimisation_fields():
+    c = JOPATConfig.tiny()
+    assert JOPATConfig.from_dict({**c.to_dict(), **OLD_OPTIMISATION}) == c
+    with pytest.raises(ValueError, match=r"unknown fields \['learning_rat'\]"):  # anything else is still refused
+        JOPATConfig.from_dict({**c.to_dict(), "learning_rat": 1e-4})
+
+
+def test_old_checkpoints_with_the_removed_fields_still_load(tmp_path):
+    import torch
+
+    from jopat_rl.checkpoint_io import config_mismatch
+    from jopat_rl.modules import JOPATWorldModel
+    from jopat_rl.training import CheckpointManager, load_world_model
+
+    torch.manual_seed(0)
+    model = JOPATWorldModel(JOPATConfig.tiny(depth=1))
+    path = CheckpointManager(tmp_path / "ckpt").save(1, model)
+    payload = torch.load(path, weights_only=False)
+    payload["config"].update(OLD_OPTIMISATION)  # as written before the fields moved to TrainConfig
+    torch.save(payload, path)
+    assert config_mismatch(payload["config"], model.cfg.to_dict()) == {}
+    loaded = load_world_model(path, use_ema=False)
+    assert loaded.cfg == model.cfg
+    target = JOPATWorldModel(JOPATConfig.tiny(depth=1))
+    CheckpointManager(tmp_path / "ckpt").load(path, model=target, restore_rng=False)
+    for (k, a), b in zip(model.state_dict().items(), target.state_dict().values()):
+        torch.testing.assert_close(a, b, msg=k)
+    # the JOPATWorldModel.save format too
+    model.save(tmp_path / "model.pt")
+    saved = torch.load(tmp_path / "model.pt", weights_only=False)
+    saved["config"].update(OLD_OPTIMISATION)
+    torch.save(saved, tmp_path / "model.pt")
+    assert JOPATWorldModel.load(tmp_path / "model.pt").cfg == model.cfg

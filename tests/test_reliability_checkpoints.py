@@ -65,8 +65,8 @@ def test_matching_checkpoint_still_loads(tmp_path):
     model = JOPATWorldModel(JOPATConfig.tiny())
     manager = CheckpointManager(tmp_path / "ckpt")
     manager.save(3, model)
-    # Training-only fields may differ (e.g. a new learning rate when resuming).
-    target = JOPATWorldModel(JOPATConfig.tiny(learning_rate=5e-4))
+    # Fields that do not change the weights may differ (e.g. fewer sampling steps when resuming).
+    target = JOPATWorldModel(JOPATConfig.tiny(num_inference_steps=5))
     payload = manager.load(model=target, restore_rng=False)
     assert payload["step"] == 3
     for (k, a), b in zip(model.state_dict().items(), target.state_dict().values()):

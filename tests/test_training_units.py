@@ -109,6 +109,15 @@ def test_train_loop_learns_and_writes_checkpoint(tmp_path):
     assert res2.resumed_from == 20 and len(res2.history) == 20
 
 
+def test_train_refuses_a_batch_of_another_size_than_batch_size(tmp_path):
+    cfg = JOPATConfig.tiny(depth=1)
+    model = JOPATWorldModel(cfg)
+    sample = make_synthetic_sampler(cfg, 4, 3)
+    with pytest.raises(ValueError, match=r"\[train\] step 0: the sampler returned 3 samples, but batch_size=4"):
+        train(model, sample, TrainConfig(steps=2, batch_size=4), tmp_path, progress=False)
+    assert sample(batch_size=4).batch_size == (4,)  # the recipes ask the sampler for the stage's batch
+
+
 def test_loss_history_reads_as_rows_and_round_trips_old_and_new_checkpoint_formats():
     from jopat_rl.training.history import LossHistory
 

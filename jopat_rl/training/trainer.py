@@ -34,12 +34,33 @@ from jopat_rl.training.seeding import seed_everything
 
 __all__ = ["TrainConfig", "TrainResult", "train"]
 
+# The paper's optimisation (appendix, tab:hyperparams), shared by pretraining and finetuning;
+# the table gives no step count, EMA decay or gradient clipping. Read through TrainConfig.paper_*.
+PAPER_OPTIMISATION = {"lr": 1e-4, "weight_decay": 1e-6, "betas": (0.9, 0.999), "warmup_steps": 1000}
+PAPER_GLOBAL_BATCH = {"pretrain": 144, "finetune": 72}
+PAPER_SCHEDULE = {"pretrain": "constant", "finetune": "cosine"}
+
 
 @dataclass
 class TrainConfig:
-    """Optimisation settings of one training stage (paper values in ``docs/recipes.md``)."""
+    """Optimisation settings of one training stage: the one place they live.
+
+    The defaults are the tiny CPU recipes' (``recipes/*/config.yaml`` set every field);
+    :meth:`paper_pretrain` and :meth:`paper_finetune` give the paper's values (appendix,
+    ``tab:hyperparams``). ``batch_size`` is per process (global batch = world size x
+    ``batch_size``); when set, :func:`train` refuses a sampler that returns another size.
+
+    Examples:
+        >>> from jopat_rl.training import TrainConfig
+        >>> tc = TrainConfig.paper_pretrain()
+        >>> tc.lr, tc.weight_decay, tc.betas, tc.batch_size, tc.schedule, tc.warmup_steps
+        (0.0001, 1e-06, (0.9, 0.999), 144, 'constant', 1000)
+        >>> TrainConfig.paper_finetune(world_size=8, steps=10_000).batch_size  # 8 x 9 = 72
+        9
+    """
 
     steps: int = 1000
+    batch_size: int | None = None  # per process; None: whatever the sampler returns (unchecked)
     lr: float = 1e-3
     weight_decay: float = 1e-6
     betas: tuple[float, float] = (0.9, 0.999)
@@ -54,9 +75,31 @@ class TrainConfig:
     seed: int = 0
     resume: bool = True
 
+    @classmethod
+    def paper_pretrain(cls, world_size: int = 1, **overrides) -> TrainConfig:
+        """Action-free pretraining as in the paper: AdamW lr 1e-4, weight decay 1e-6, betas (0.9, 0.999),
+        global batch 144, constant LR after 1000 warmup steps. ``batch_size`` is ``144 // world_size``."""
+        return cls._paper("pretrain", world_size, overrides)
+
+    @classmethod
+    def paper_finetune(cls, world_size: int = 1, **overrides) -> TrainConfig:
+        """Finetuning as in the paper: as :meth:`paper_pretrain`, with global batch 72 and a cosine schedule."""
+        return cls._paper("finetune", world_size, overrides)
+
+    @classmethod
+    def _paper(cls, stage: str, world_size: int, overrides: dict) -> TrainConfig:
+        batch = PAPER_GLOBAL_BATCH[stage]
+        if world_size < 1 or batch % world_size:
+            raise ValueError(f"paper {stage}: the global batch {batch} cannot be split over world_size={world_size}")
+        d = {**PAPER_OPTIMISATION, "batch_size": batch // world_size, "schedule": PAPER_SCHEDULE[stage], **overrides}
+        return cls.from_mapping(d, where=f"paper {stage}")
+
     def problems(self):
         if self.steps < 1:
             yield f"steps={self.steps} must be >= 1"
+        if self.batch_size is not None and (isinstance(self.batch_size, bool) or not isinstance(self.batch_size, int)
+                                            or self.batch_size < 1):
+            yield f"batch_size={self.batch_size!r} must be an integer >= 1 (or None)"
         if not self.lr > 0:
             yield f"lr={self.lr} must be > 0"
         if self.weight_decay < 0:
@@ -151,6 +194,9 @@ def train(model: nn.Module, sample_batch: Callable[[], object], cfg: TrainConfig
     for step in bar:
         with timeit(f"{name}/sample"):
             batch = sample_batch()
+        if cfg.batch_size is not None and batch.numel() != cfg.batch_size:
+            raise ValueError(f"[{name}] step {step}: the sampler returned {batch.numel()} samples, but "
+                             f"batch_size={cfg.batch_size}; build the sampler with the stage's batch_size")
         with timeit(f"{name}/forward"):
             total, terms = loss_fn(batch)
         if not torch.isfinite(total):

@@ -237,15 +237,17 @@ def held_out_window(task: str, camera: str, image_size: int, grid_size: int, ste
 
 def make_synthetic_sampler(model_cfg: JOPATConfig, num_samples: int, batch_size: int, seed: int = 0,
                            action_free: bool = False):
-    """``sample()`` over a fixed synthetic dataset (:func:`~jopat_rl.data.synthetic.make_synthetic_batch`);
-    indices come from torch's global RNG, so they are part of the checkpointed RNG state."""
+    """``sample(batch_size=batch_size)`` over a fixed synthetic dataset of ``model_cfg``'s windows
+    (:func:`~jopat_rl.data.synthetic.make_synthetic_batch`); indices come from torch's global RNG, so
+    they are part of the checkpointed RNG state."""
     from jopat_rl.data.synthetic import make_synthetic_batch
 
     data = make_synthetic_batch(model_cfg, num_samples, seed=seed,
                                 action_free=torch.full((num_samples,), action_free) if action_free else None)
+    default = batch_size
 
-    def sample():
-        return data[torch.randint(0, num_samples, (batch_size,))]
+    def sample(batch_size: int | None = None):
+        return data[torch.randint(0, num_samples, (batch_size or default,))]
 
     sample.data = data
     return sample

@@ -123,10 +123,12 @@ def check_eval(c) -> None:
 
 
 def train_config(stage, seed: int):
+    """The stage's :class:`~jopat_rl.training.TrainConfig` (``batch_size`` included, per process);
+    the other keys of a stage (``demo_fraction``, ``init_from``, ``use_ema``) are not optimisation."""
     from omegaconf import OmegaConf
 
     from jopat_rl.training import TrainConfig
 
     d = OmegaConf.to_container(stage, resolve=True)
-    d = {k: v for k, v in d.items() if k not in ("batch_size", "demo_fraction", "init_from", "use_ema")}
+    d = {k: v for k, v in d.items() if k not in ("demo_fraction", "init_from", "use_ema")}
     return TrainConfig.from_mapping({**d, "seed": seed})
