@@ -57,7 +57,7 @@ def long_run(steps: int, run_dir: str | Path, *, batch_size: int = 4, collect_ev
     """
     run_dir = Path(run_dir)
     cfg = JOPATConfig.tiny()
-    spec = WindowSpec()
+    spec = WindowSpec.from_config(cfg)
     source = MetaWorldRolloutSource(task, num_episodes=10**9, steps=episode_steps, camera="corner",
                                     size=(cfg.image_size, cfg.image_size), seed=seed, noise=0.1)
     queries = query_grid(cfg.image_size, cfg.image_size, cfg.track_grid[0])

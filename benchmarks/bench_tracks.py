@@ -59,9 +59,11 @@ def bench_trackers(size=224, frames=19, reps=5):
 def bench_buffer(size=224, batch=32, iters=50, ratio=0.5):
     from tensordict import TensorDict
 
+    from jopat_rl import JOPATConfig
     from jopat_rl.data.buffers import FrameStore, mixed_buffer, window_buffer
-    from jopat_rl.data.windows import build_window_samples
+    from jopat_rl.data.windows import WindowSpec, build_window_samples
 
+    spec = WindowSpec.from_config(JOPATConfig.paper())  # 224 px, 25 x 25 = 625 queries, H_p = 19
     tmp = tempfile.mkdtemp()
     store = FrameStore(400, f"{tmp}/frames")
     T, N = 100, 625
@@ -74,7 +76,7 @@ def bench_buffer(size=224, batch=32, iters=50, ratio=0.5):
                          "track_mask": torch.arange(19)[None] < (T - 1 - torch.arange(n))[:, None],
                          "step": torch.arange(n)}, [n])
         ep = TensorDict({"pixels": px} if af else {"pixels": px, "action": torch.randn(T, 4)}, [T])
-        samples.append(build_window_samples(ep, tr, action_dim=4, frames="index", frame_offset=off, episode_id=e))
+        samples.append(build_window_samples(ep, tr, spec, action_dim=4, frames="index", frame_offset=off, episode_id=e))
     mb = mixed_buffer(window_buffer(samples[0], store, f"{tmp}/d"), window_buffer(samples[1], store, f"{tmp}/v"),
                       ratio, batch)
     mb.sample()

@@ -36,6 +36,7 @@ from jopat_rl import keys as K
 from jopat_rl.data.buffers import FrameStore, mixed_buffer, samples_from_source, window_buffer
 from jopat_rl.data.sources import EpisodeListSource
 from jopat_rl.data.synthetic import make_synthetic_batch
+from jopat_rl.data.windows import WindowSpec
 from jopat_rl.modules import JOPATWorldModel
 from jopat_rl.objectives import JOPATLoss
 from jopat_rl.summary import denoise_flops, encoder_flops
@@ -143,8 +144,10 @@ def bench_data(preset: str, batch: int, args) -> dict:
         demo = _episodes(4, 60, cfg.image_size, cfg.action_dim, 0)
         video = _episodes(4, 60, cfg.image_size, cfg.action_dim, 1)
         store = FrameStore(1000, f"{tmp}/frames")
-        d = samples_from_source(EpisodeListSource(demo), None, store, action_dim=cfg.action_dim)
-        v = samples_from_source(EpisodeListSource(video), None, store, action_dim=cfg.action_dim, action_free=True)
+        spec = WindowSpec.from_config(cfg)
+        d = samples_from_source(EpisodeListSource(demo), None, store, spec, action_dim=cfg.action_dim)
+        v = samples_from_source(EpisodeListSource(video), None, store, spec, action_dim=cfg.action_dim,
+                                action_free=True)
         rd = window_buffer(d, store, f"{tmp}/demo", batch_size=batch)
         rv = window_buffer(v, store, f"{tmp}/video", batch_size=batch)
         mb = mixed_buffer(rd, rv, demo_fraction=0.5, batch_size=batch)

@@ -4,9 +4,13 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage
 
+from jopat_rl import JOPATConfig
 from jopat_rl import keys as K
 from jopat_rl.data.buffers import FrameStore, mixed_buffer, samples_from_source, window_buffer
 from jopat_rl.data.sources import EpisodeListSource
+from jopat_rl.data.windows import WindowSpec
+
+SPEC = WindowSpec.from_config(JOPATConfig.paper())
 
 
 def _eps(n, T, A=4, seed=0):
@@ -24,8 +28,8 @@ def _eps(n, T, A=4, seed=0):
 def buffers(tmp_path):
     store = FrameStore(1000, tmp_path / "frames")
     demo_src, video_src = EpisodeListSource(_eps(2, 25)), EpisodeListSource(_eps(3, 30, seed=1))
-    d = samples_from_source(demo_src, None, store, action_dim=4)
-    v = samples_from_source(video_src, None, store, action_dim=4, action_free=True)
+    d = samples_from_source(demo_src, None, store, SPEC, action_dim=4)
+    v = samples_from_source(video_src, None, store, SPEC, action_dim=4, action_free=True)
     rd = window_buffer(d, store, tmp_path / "demo", batch_size=16)
     rv = window_buffer(v, store, tmp_path / "video", batch_size=16)
     return store, rd, rv, demo_src, video_src

@@ -13,6 +13,7 @@ import pytest  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
+from jopat_rl import JOPATConfig  # noqa: E402
 from jopat_rl import keys as K  # noqa: E402
 from jopat_rl.data.episode import DataError  # noqa: E402
 from jopat_rl.data.sources import EpisodeListSource, LeRobotSource, VideoFolderSource  # noqa: E402
@@ -20,6 +21,8 @@ from jopat_rl.data.video import CorruptVideoError, decode_video  # noqa: E402
 from jopat_rl.data.windows import ShortEpisodeError, WindowSpec, build_window_samples  # noqa: E402
 from jopat_rl.data.track_cache import TrackCache, extract_tracks  # noqa: E402
 from test_sources import _make_lerobot  # noqa: E402
+
+SPEC = WindowSpec.from_config(JOPATConfig.paper())
 
 
 def _mp4(path, T=20, size=32, faststart=False):
@@ -69,7 +72,7 @@ def test_video_folder_corrupt_and_truncated_files_name_file_and_episode(video_fo
 def test_track_extraction_stops_with_the_bad_file_named_and_keeps_finished_work(video_folder, tmp_path):
     cache = tmp_path / "cache"
     with pytest.raises(CorruptVideoError, match="episode 1: .*b_truncated.mp4"):
-        extract_tracks(VideoFolderSource(video_folder, size=None), cache, grid_size=4, progress=False)
+        extract_tracks(VideoFolderSource(video_folder, size=None), cache, spec=SPEC, grid_size=4, progress=False)
     assert TrackCache(cache).episodes() == [0] and not list(cache.glob(".tmp-*"))
 
 
@@ -143,13 +146,13 @@ def test_lerobot_truncated_video(lerobot_root, tmp_path):
 # ----------------------------------------------------------------- short episodes, NaN, images
 def test_short_episode_is_a_logged_skip_or_a_named_error(tmp_path, caplog):
     eps = [TensorDict({K.PIXELS: torch.zeros(T, 3, 16, 16, dtype=torch.uint8)}, [T]) for T in (6, 1)]
-    stats = extract_tracks(EpisodeListSource(eps), tmp_path, grid_size=3, progress=False)
+    stats = extract_tracks(EpisodeListSource(eps), tmp_path, spec=SPEC, grid_size=3, progress=False)
     assert stats["skipped"] == 1 and "skipping episode 1: 1 frames" in caplog.text
     assert TrackCache(tmp_path).skipped() == [1]
     with pytest.raises(ShortEpisodeError, match="episode 7: 12 frames, a window needs at least 20"):
         build_window_samples(TensorDict({K.PIXELS: torch.zeros(12, 3, 8, 8, dtype=torch.uint8),
                                          K.ACTION: torch.zeros(12, 4)}, [12]), None,
-                             WindowSpec(complete_only=True), episode_id=7)
+                             WindowSpec.from_config(JOPATConfig.paper(), complete_only=True), episode_id=7)
 
 
 @pytest.mark.parametrize("key", [K.ACTION, K.STATE])
@@ -194,9 +197,9 @@ def test_wrong_images_at_the_source_boundary(pixels, message):
 def test_wrong_images_at_the_window_boundary():
     with pytest.raises(ValueError, match=r"episode 4 pixels: expected shape \[\*, 3, \*, \*\], got \[30, 16, 16, 3\]"):
         build_window_samples(TensorDict({K.PIXELS: torch.zeros(30, 16, 16, 3, dtype=torch.uint8)}, [30]), None,
-                             episode_id=4, action_dim=4)
+                             SPEC, episode_id=4, action_dim=4)
     with pytest.raises(ValueError, match="episode 4 pixels: expected dtype torch.uint8, got torch.float32"):
-        build_window_samples(TensorDict({K.PIXELS: torch.rand(30, 3, 16, 16)}, [30]), None, episode_id=4,
+        build_window_samples(TensorDict({K.PIXELS: torch.rand(30, 3, 16, 16)}, [30]), None, SPEC, episode_id=4,
                              action_dim=4)
 
 

@@ -8,14 +8,17 @@ import numpy as np
 import pytest
 import torch
 
+from jopat_rl import JOPATConfig
 from jopat_rl import keys as K
 from jopat_rl.data.buffers import FrameStore, mixed_buffer, samples_from_source, window_buffer
 from jopat_rl.data.sources import LeRobotSource, MetaWorldRolloutSource, VideoFolderSource
 from jopat_rl.data.video import decode_video
 from jopat_rl.data.track_cache import TrackCache, extract_tracks
+from jopat_rl.data.windows import WindowSpec
 
 
 GRID = 10  # N = 100 points, 64x64 frames: the shapes of JOPATConfig.tiny()
+SPEC = WindowSpec.from_config(JOPATConfig.tiny())
 
 
 def _loss_step(batch):
@@ -84,9 +87,9 @@ def test_mp4_folder_round_trip(tmp_path):
     src = VideoFolderSource(vids, size=(64, 64), fps=15)
     assert src.load(0).data[K.PIXELS].shape == (30, 3, 64, 64)
     cache = TrackCache(tmp_path / "cache")
-    extract_tracks(src, cache.root, grid_size=GRID, progress=False)
+    extract_tracks(src, cache.root, spec=SPEC, grid_size=GRID, progress=False)
     store = FrameStore(200, tmp_path / "frames")
-    s = samples_from_source(src, cache, store, action_dim=4)
+    s = samples_from_source(src, cache, store, SPEC, action_dim=4)
     rb = window_buffer(s, store, tmp_path / "rb", batch_size=8)
     b = rb.sample()
     check_batch(b, 8, 64, 64)
@@ -137,9 +140,10 @@ def test_lerobot_round_trip(tmp_path):
     with pytest.raises(KeyError, match="camera_key 'nope'"):
         LeRobotSource("local/jopat_test", root, camera_key="nope")
     cache = TrackCache(tmp_path / "cache")
-    extract_tracks(src, cache.root, grid_size=GRID, progress=False)
+    extract_tracks(src, cache.root, spec=SPEC, grid_size=GRID, progress=False)
     store = FrameStore(100, tmp_path / "frames")
-    demo = window_buffer(samples_from_source(src, cache, store, action_dim=4), store, tmp_path / "d", batch_size=8)
+    demo = window_buffer(samples_from_source(src, cache, store, SPEC, action_dim=4), store, tmp_path / "d",
+                         batch_size=8)
     b = demo.sample()
     check_batch(b, 8, 64, 64)
     e, t = b["episode"], b["step"]
@@ -151,14 +155,15 @@ def test_metaworld_rollout_round_trip_with_gt_tracks(tmp_path):
     pytest.importorskip("metaworld")
     src = MetaWorldRolloutSource("reach-v3", num_episodes=2, steps=22, camera="corner", size=(64, 64))
     cache = TrackCache(tmp_path / "cache")
-    stats = extract_tracks(src, cache.root, grid_size=GRID, progress=False)
+    stats = extract_tracks(src, cache.root, spec=SPEC, grid_size=GRID, progress=False)
     assert stats["computed"] == 2
     w = cache.read(0)["windows"]
     assert w[K.TRACKS].shape == (21, 19, GRID * GRID, 2)
     assert w[K.VISIBILITY].float().mean() > 0.5
     store = FrameStore(100, tmp_path / "frames")
-    demo = window_buffer(samples_from_source(src, cache, store, action_dim=4), store, tmp_path / "d", batch_size=8)
-    video = window_buffer(samples_from_source(src, cache, store, action_dim=4, action_free=True), store,
+    demo = window_buffer(samples_from_source(src, cache, store, SPEC, action_dim=4), store, tmp_path / "d",
+                         batch_size=8)
+    video = window_buffer(samples_from_source(src, cache, store, SPEC, action_dim=4, action_free=True), store,
                           tmp_path / "v", batch_size=8)
     b = mixed_buffer(demo, video, 0.5, batch_size=8).sample()
     check_batch(b, 8, 64, 64)

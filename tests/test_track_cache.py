@@ -13,10 +13,13 @@ import torch
 from tensordict import TensorDict
 
 import jopat_rl.tracks
+from jopat_rl import JOPATConfig
 from jopat_rl.data.sources import EpisodeListSource, VideoFolderSource
 from jopat_rl.data.track_cache import TrackCache, extract_tracks, merge_caches, parse_shard
+from jopat_rl.data.windows import WindowSpec
 
 REPO = Path(jopat_rl.tracks.__file__).resolve().parents[2]
+SPEC = WindowSpec.from_config(JOPATConfig.paper())  # what the CLI's default --preset paper gives
 
 
 def _write_mp4(path, T=24, size=48, seed=0):
@@ -51,7 +54,7 @@ def _cli(videos, cache, shard, *extra, progress=False):
 
 def _reference(videos, tmp_path):
     root = tmp_path / "reference"
-    extract_tracks(VideoFolderSource(videos, size=None), root, grid_size=5, progress=False)
+    extract_tracks(VideoFolderSource(videos, size=None), root, spec=SPEC, grid_size=5, progress=False)
     return TrackCache(root)
 
 
@@ -67,7 +70,7 @@ def test_extract_resume_and_short_episode(tmp_path, caplog):
     eps = [TensorDict({"pixels": torch.randint(0, 255, (T, 3, 32, 32), dtype=torch.uint8, generator=g)}, [T])
            for T in (10, 1, 7)]
     src = EpisodeListSource(eps)
-    s1 = extract_tracks(src, tmp_path, grid_size=4, progress=False)
+    s1 = extract_tracks(src, tmp_path, spec=SPEC, grid_size=4, progress=False)
     assert s1 == {"computed": 2, "cached": 0, "skipped": 1, "shard": "0/1"}
     assert "episode 1: 1 frames" in caplog.text
     cache = TrackCache(tmp_path)
@@ -77,7 +80,7 @@ def test_extract_resume_and_short_episode(tmp_path, caplog):
     assert e0["windows", "track_mask"][-1].tolist() == [True] + [False] * 18
     assert int(e0["num_frames"]) == 10
     mtime = cache.entry(0).stat().st_mtime_ns
-    s2 = extract_tracks(src, tmp_path, grid_size=4, progress=False)
+    s2 = extract_tracks(src, tmp_path, spec=SPEC, grid_size=4, progress=False)
     assert s2 == {"computed": 0, "cached": 3, "skipped": 0, "shard": "0/1"}
     assert cache.entry(0).stat().st_mtime_ns == mtime
     with pytest.raises(KeyError, match="episode 5: no track cache entry"):
@@ -109,7 +112,7 @@ def test_two_processes_shards_merge(videos, tmp_path):
             assert (c.read(e) == ref.read(e)).all(), f"episode {e} differs from the single-process reference"
     # conflicting content is refused
     bad = tmp_path / "bad"
-    extract_tracks(VideoFolderSource(videos, size=(32, 32)), bad, grid_size=5, progress=False)
+    extract_tracks(VideoFolderSource(videos, size=(32, 32)), bad, spec=SPEC, grid_size=5, progress=False)
     with pytest.raises(ValueError, match="conflicting track entries"):
         merge_caches(merged, bad)
 

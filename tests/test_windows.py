@@ -5,10 +5,13 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from jopat_rl import JOPATConfig
 from jopat_rl import keys as K
 from jopat_rl.data.windows import (ShortEpisodeError, WindowSpec, anchor_steps, build_window_samples,
                                    compute_window_tracks, window_indices)
 from jopat_rl.tracks.base import TrackResult
+
+SPEC = WindowSpec.from_config(JOPATConfig.paper())  # H = 16, H_p = K = 19
 
 
 def _naive(T, t, H=16, Hp=19, Kh=19):
@@ -20,7 +23,7 @@ def _naive(T, t, H=16, Hp=19, Kh=19):
 
 def test_explicit_indices_first_middle_last():
     T = 40
-    idx = window_indices(T, WindowSpec())
+    idx = window_indices(T, SPEC)
     assert idx["step"].tolist() == list(range(39))  # anchors 0..T-2
     # first step: history repeats o_0
     assert idx["history_index"][0].tolist() == [0, 0]
@@ -46,7 +49,7 @@ def test_explicit_indices_first_middle_last():
 
 @pytest.mark.parametrize("T", [2, 3, 17, 18, 19, 20, 21, 37])
 def test_matches_naive_reference(T):
-    idx = window_indices(T, WindowSpec())
+    idx = window_indices(T, SPEC)
     for t in idx["step"].tolist():
         r = _naive(T, t)
         assert idx["history_index"][t].tolist() == r["hist"]
@@ -57,9 +60,9 @@ def test_matches_naive_reference(T):
 
 def test_short_episodes():
     with pytest.raises(ShortEpisodeError, match="episode 7: 1 frames, a window needs at least 2"):
-        anchor_steps(1, WindowSpec(), episode=7)
-    assert anchor_steps(2, WindowSpec()).tolist() == [0]
-    spec = WindowSpec(complete_only=True)
+        anchor_steps(1, SPEC, episode=7)
+    assert anchor_steps(2, SPEC).tolist() == [0]
+    spec = WindowSpec.from_config(JOPATConfig.paper(), complete_only=True)
     assert spec.span == 19
     with pytest.raises(ShortEpisodeError, match="episode ep3: 19 frames, a window needs at least 20"):
         anchor_steps(19, spec, episode="ep3")
@@ -72,10 +75,10 @@ def test_short_episodes():
 def test_short_episode_skip_is_logged(caplog):
     ep = TensorDict({K.PIXELS: torch.zeros(1, 3, 4, 4, dtype=torch.uint8)}, [1])
     with caplog.at_level(logging.WARNING):
-        assert build_window_samples(ep, None, action_dim=4, episode_id=12, on_short="skip") is None
+        assert build_window_samples(ep, None, SPEC, action_dim=4, episode_id=12, on_short="skip") is None
     assert "episode 12" in caplog.text
     with pytest.raises(ShortEpisodeError, match="episode 12"):
-        build_window_samples(ep, None, action_dim=4, episode_id=12)
+        build_window_samples(ep, None, SPEC, action_dim=4, episode_id=12)
 
 
 class FrameIdTracker:
@@ -100,8 +103,8 @@ def test_samples_content_and_track_anchoring():
     T = 30
     ep = _episode(T)
     q = torch.tensor([[1.0, 2.0], [3.0, 4.0]])
-    tr = compute_window_tracks(ep[K.PIXELS], FrameIdTracker(), q)
-    s = build_window_samples(ep, tr, episode_id=3)
+    tr = compute_window_tracks(ep[K.PIXELS], FrameIdTracker(), q, SPEC)
+    s = build_window_samples(ep, tr, SPEC, episode_id=3)
     assert s.batch_size == (29,)
     for t in (0, 1, 13, 14, 28):
         r = _naive(T, t)
@@ -120,23 +123,84 @@ def test_samples_content_and_track_anchoring():
 
 
 def test_action_free_samples():
-    s = build_window_samples(_episode(25, actions=False), None, action_dim=4)
+    s = build_window_samples(_episode(25, actions=False), None, SPEC, action_dim=4)
     assert s[K.IS_ACTION_FREE].all()
     assert s[K.ACTION_CHUNK].shape == (24, 19, 4) and (s[K.ACTION_CHUNK] == 0).all()
     assert not s[K.ACTION_MASK].any()
     with pytest.raises(ValueError, match="needs action_dim"):
-        build_window_samples(_episode(25, actions=False), None)
+        build_window_samples(_episode(25, actions=False), None, SPEC)
 
 
 def test_index_mode_and_bad_shapes():
     ep = _episode(22)
-    s = build_window_samples(ep, None, frames="index", frame_offset=100)
+    s = build_window_samples(ep, None, SPEC, frames="index", frame_offset=100)
     assert s[K.PIXELS_HISTORY + "_index"][0].tolist() == [100, 100]
     assert s[K.FUTURE_PIXELS + "_index"][5].tolist() == [121, 121]
     bad = TensorDict({K.PIXELS: torch.zeros(22, 6, 5, 3, dtype=torch.uint8)}, [22])
     with pytest.raises(ValueError, match=r"pixels: expected shape \[\*, 3, \*, \*\], got \[22, 6, 5, 3\]"):
-        build_window_samples(bad, None, action_dim=2)
+        build_window_samples(bad, None, SPEC, action_dim=2)
     ep2 = _episode(22)
     ep2[K.ACTION] = torch.zeros(22, 3)
     with pytest.raises(ValueError, match=r"action: expected shape \[22, 4\], got \[22, 3\]"):
-        build_window_samples(ep2, None, action_dim=4)
+        build_window_samples(ep2, None, SPEC, action_dim=4)
+
+
+def test_windowspec_has_no_size_defaults():
+    with pytest.raises(TypeError):
+        WindowSpec()  # a hand-made spec could silently disagree with the model
+    with pytest.raises(ValueError, match=r"WindowSpec.future_offset=0 must be an integer >= 1"):
+        WindowSpec(history=2, future_offset=0, future_frames=2, track_horizon=19, action_horizon=19)
+
+
+def _tiny_frames_episode(T, A=4, size=64):
+    """Frame id coded in every pixel; action a_t = (t, t, ...)."""
+    px = torch.arange(T, dtype=torch.uint8).view(T, 1, 1, 1).expand(T, 3, size, size).clone()
+    return TensorDict({K.PIXELS: px, K.ACTION: torch.arange(T).float().view(T, 1).expand(T, A).clone()}, [T])
+
+
+def test_config_drives_the_windows_the_loss_sees():
+    from jopat_rl.modules import JOPATWorldModel
+    from jopat_rl.objectives import JOPATLoss
+    from jopat_rl.tracks.grid import query_grid
+
+    a = JOPATConfig.tiny(depth=1)  # H = 16, K = 19, H_p = 19
+    b = JOPATConfig.tiny(depth=1, future_offset=8, action_horizon=12, track_horizon=11)  # 11 + 1 = 12 = 6 x 2
+    T = 40
+    ep = _tiny_frames_episode(T)
+    q = query_grid(64, 64, a.track_grid[0])
+    batches = {}
+    for name, cfg in (("a", a), ("b", b)):
+        spec = WindowSpec.from_config(cfg)
+        assert (spec.future_offset, spec.action_horizon, spec.track_horizon) == (
+            cfg.future_offset, cfg.action_horizon, cfg.track_horizon)
+        tracks = compute_window_tracks(ep[K.PIXELS], FrameIdTracker(), q, spec)
+        s = build_window_samples(ep, tracks, spec, episode_id=0)
+        H, Ka, Hp = cfg.future_offset, cfg.action_horizon, cfg.track_horizon
+        assert s[K.FUTURE_PIXELS].shape == (T - 1, 2, 3, 64, 64)
+        assert s[K.ACTION_CHUNK].shape == (T - 1, Ka, 4)
+        assert s[K.TRACKS].shape == (T - 1, Hp, 100, 2) and s[K.VISIBILITY].shape == (T - 1, Hp, 100)
+        t = 3
+        assert s[K.FUTURE_PIXELS][t, :, 0, 0, 0].tolist() == [t + H, t + H + 1]
+        assert s[K.ACTION_CHUNK][t, :, 0].tolist() == [float(t + k) for k in range(Ka)]
+        assert s[K.TRACKS][t, :, 0, 1].tolist() == [float(t + 1 + k) for k in range(Hp)]
+        assert s[K.FUTURE_MASK].tolist() == [u + H + 1 <= T - 1 for u in range(T - 1)]
+        batches[name] = s[:2]
+    # the frame indices differ as H, K and H_p say
+    assert batches["a"][K.FUTURE_PIXELS][0, :, 0, 0, 0].tolist() == [16, 17]
+    assert batches["b"][K.FUTURE_PIXELS][0, :, 0, 0, 0].tolist() == [8, 9]
+
+    torch.manual_seed(0)
+    loss_a, loss_b = JOPATLoss(JOPATWorldModel(a)), JOPATLoss(JOPATWorldModel(b))
+    for loss, own in ((loss_a, batches["a"]), (loss_b, batches["b"])):
+        out = loss(own)
+        assert all(torch.isfinite(v) for k, v in out.items() if k.startswith("loss_"))
+    with pytest.raises(ValueError, match=r"key 'action_chunk': expected shape \[B, 19, 4\], got \[2, 12, 4\]: "
+                                         r"the world model's JOPATConfig has action_horizon \(K\)=19, action_dim=4"):
+        loss_a(batches["b"])
+    with pytest.raises(ValueError, match=r"key 'action_chunk': expected shape \[B, 12, 4\], got \[2, 19, 4\]"):
+        loss_b(batches["a"])
+    mixed = batches["a"].clone()
+    mixed[K.TRACKS], mixed[K.VISIBILITY] = batches["b"][K.TRACKS], batches["b"][K.VISIBILITY]
+    with pytest.raises(ValueError, match=r"key 'tracks': expected shape \[B, 19, 100, 2\], got \[2, 11, 100, 2\]: "
+                                         r".*track_horizon \(H_p\)=19.*WindowSpec.from_config"):
+        loss_a(mixed)

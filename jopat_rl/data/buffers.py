@@ -15,11 +15,14 @@ Action-free samples carry ``is_action_free=True``, a zero ``action_chunk`` and a
 Example:
     >>> import tempfile, torch
     >>> from tensordict import TensorDict
+    >>> from jopat_rl import JOPATConfig
     >>> from jopat_rl.data.sources import EpisodeListSource
+    >>> from jopat_rl.data.windows import WindowSpec
     >>> eps = [TensorDict({"pixels": torch.zeros(24, 3, 8, 8, dtype=torch.uint8),
     ...                    "action": torch.ones(24, 4)}, [24])]
     >>> store = FrameStore(100, tempfile.mkdtemp())
-    >>> samples = samples_from_source(EpisodeListSource(eps), None, store, action_dim=4)
+    >>> spec = WindowSpec.from_config(JOPATConfig.tiny())
+    >>> samples = samples_from_source(EpisodeListSource(eps), None, store, spec, action_dim=4)
     >>> rb = window_buffer(samples, store, tempfile.mkdtemp(), batch_size=4)
     >>> rb.sample()["pixels_history"].shape
     torch.Size([4, 2, 3, 8, 8])
@@ -82,14 +85,15 @@ class GatherFrames(Transform):
         return self.forward(td)
 
 
-def samples_from_source(source, cache, store: FrameStore, spec: WindowSpec = WindowSpec(), *,
+def samples_from_source(source, cache, store: FrameStore, spec: WindowSpec, *,
                         action_dim: int, action_free: bool | None = None, episodes=None,
                         on_short: str = "skip") -> TensorDict:
     """Window samples (index mode) of every episode of ``source`` with tracks from ``cache``.
 
     ``cache`` is a :class:`~jopat_rl.data.track_cache.TrackCache` (``None``: no track keys, for tests
     of the action/frame path). ``action_free=True`` drops actions even if the source has them.
-    Episodes shorter than a window are skipped with a logged warning.
+    Episodes shorter than a window are skipped with a logged warning. ``spec`` is the model's
+    windows, :meth:`WindowSpec.from_config(model_cfg) <jopat_rl.data.windows.WindowSpec.from_config>`.
     """
     out = []
     ids = source.episode_ids() if episodes is None else episodes

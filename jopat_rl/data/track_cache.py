@@ -30,10 +30,13 @@ Command line (progress bar on stderr)::
 Example:
     >>> import tempfile, torch
     >>> from tensordict import TensorDict
+    >>> from jopat_rl import JOPATConfig
     >>> from jopat_rl.data.sources import EpisodeListSource
+    >>> from jopat_rl.data.windows import WindowSpec
     >>> eps = [TensorDict({"pixels": torch.randint(0, 255, (6, 3, 32, 32), dtype=torch.uint8)}, [6])]
     >>> root = tempfile.mkdtemp()
-    >>> stats = extract_tracks(EpisodeListSource(eps), root, grid_size=5, progress=False)
+    >>> spec = WindowSpec.from_config(JOPATConfig.tiny())
+    >>> stats = extract_tracks(EpisodeListSource(eps), root, spec=spec, grid_size=5, progress=False)
     >>> stats["computed"], TrackCache(root).read(0)["windows", "tracks"].shape
     (1, torch.Size([5, 19, 25, 2]))
 """
@@ -52,6 +55,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
+from jopat_rl.config import JOPATConfig
 from jopat_rl.data.windows import ShortEpisodeError, WindowSpec, anchor_steps, compute_window_tracks
 from jopat_rl.tracks.grid import query_grid
 
@@ -152,12 +156,14 @@ class TrackCache:
         os.replace(tmp, self.skip_marker(episode_id))
 
 
-def extract_tracks(source, cache_root: str | os.PathLike, tracker=None, spec: WindowSpec = WindowSpec(),
+def extract_tracks(source, cache_root: str | os.PathLike, tracker=None, *, spec: WindowSpec,
                    grid_size: int = 25, margin: int | None = None, shard: str | tuple[int, int] | None = None,
                    progress: bool = True, delay_s: float = 0.0) -> dict:
     """Compute and cache tracks for every episode of ``source`` in this shard; resume-safe.
 
-    ``tracker`` defaults to ``source.default_tracker()``. Queries are the ``grid_size**2`` grid of
+    ``spec`` is the model's windows (:meth:`~jopat_rl.data.windows.WindowSpec.from_config`): its track
+    horizon H_p sets the tracked steps per anchor. ``tracker`` defaults to ``source.default_tracker()``.
+    Queries are the ``grid_size**2`` grid of
     :func:`~jopat_rl.tracks.grid.query_grid` on each anchor's reference frame. Returns counts
     ``{"computed", "cached", "skipped", "shard"}``. ``delay_s`` sleeps after each episode (throttling).
     """
@@ -236,6 +242,14 @@ def _make_source(spec: str, size: int | None, fps: float | None):
     raise ValueError(f"--source: expected video_folder:DIR, lerobot:REPO@ROOT or metaworld:TASK[:N[:STEPS]], got {spec!r}")
 
 
+def _cli_config(preset: str, track_horizon: int | None) -> JOPATConfig:
+    """The preset, with ``track_horizon`` (and the time padding it needs) when given."""
+    cfg = getattr(JOPATConfig, preset)()
+    if track_horizon is None:
+        return cfg
+    return cfg.replace(track_horizon=track_horizon, track_time_padding=-track_horizon % cfg.track_patch[0])
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description="Extract and cache JOPAT point tracks per episode.")
     p.add_argument("--source", required=True)
@@ -244,8 +258,11 @@ def main(argv=None) -> dict:
     p.add_argument("--tracker", default="default", choices=["default", "lk"])
     p.add_argument("--size", type=int, default=None)
     p.add_argument("--fps", type=float, default=None)
-    p.add_argument("--grid-size", type=int, default=25)
-    p.add_argument("--track-horizon", type=int, default=19)
+    p.add_argument("--preset", default="paper", choices=("paper", "tiny"),
+                   help="JOPATConfig preset whose windows (track horizon) and query grid the cache is for")
+    p.add_argument("--grid-size", type=int, default=None, help="query grid side (default: the preset's)")
+    p.add_argument("--track-horizon", type=int, default=None,
+                   help="H_p, the model's track_horizon (default: the preset's)")
     p.add_argument("--delay-s", type=float, default=0.0)
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
@@ -256,8 +273,10 @@ def main(argv=None) -> dict:
         from jopat_rl.tracks.lucas_kanade import LucasKanadeTracker
 
         tracker = LucasKanadeTracker()
-    stats = extract_tracks(src, a.cache, tracker, WindowSpec(track_horizon=a.track_horizon), a.grid_size,
-                           shard=a.shard, progress=not a.no_progress, delay_s=a.delay_s)
+    spec = WindowSpec.from_config(_cli_config(a.preset, a.track_horizon))
+    grid = a.grid_size or getattr(JOPATConfig, a.preset)().track_grid[0]
+    stats = extract_tracks(src, a.cache, tracker, spec=spec, grid_size=grid, shard=a.shard,
+                           progress=not a.no_progress, delay_s=a.delay_s)
     print(json.dumps(stats))
     return stats
 

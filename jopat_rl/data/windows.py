@@ -1,7 +1,7 @@
 """JOPAT training windows: index arithmetic, per-anchor tracks and sample assembly.
 
 For an episode of ``T`` frames ``o_0..o_{T-1}`` and actions ``a_0..a_{T-1}`` (``a_t`` is taken at
-``o_t``), the sample anchored at step ``t`` holds (paper Sec. 3.1-3.2, defaults ``H=16``,
+``o_t``), the sample anchored at step ``t`` holds (paper Sec. 3.1-3.2, paper values ``H=16``,
 ``H_p=K=19``)::
 
     pixels_history = o[clamp(t-1, 0)], o[t]                  # o_{t-1:t}; t=0 repeats o_0
@@ -13,10 +13,16 @@ For an episode of ``T`` frames ``o_0..o_{T-1}`` and actions ``a_0..a_{T-1}`` (``
 
 Padding repeats the last frame / track step / action and sets the mask False. Anchors are
 ``t = 0..T-2`` (every step with at least one future frame, so every sample has a track target);
-``WindowSpec(complete_only=True)`` keeps only ``t = 0..T-1-span`` with
-``span = max(H+1, H_p, K-1)`` (= 19), i.e. windows with no padding at all. An episode with no
-anchor is "shorter than a window": :class:`ShortEpisodeError` names it, or it is skipped with a
-logged warning (``on_short="skip"``).
+``WindowSpec.from_config(cfg, complete_only=True)`` keeps only ``t = 0..T-1-span`` with
+``span = max(H+1, H_p, K-1)`` (= 19 for the paper), i.e. windows with no padding at all. An
+episode with no anchor is "shorter than a window": :class:`ShortEpisodeError` names it, or it
+is skipped with a logged warning (``on_short="skip"``).
+
+The window sizes are the model's: build the spec with :meth:`WindowSpec.from_config` from the
+:class:`~jopat_rl.JOPATConfig` being trained. ``WindowSpec`` has no size defaults and every
+function here takes the spec explicitly, so ``JOPATConfig(future_offset=32)`` trains on
+``o_{t+32:t+33}``, and :class:`~jopat_rl.objectives.JOPATLoss` refuses windows whose shapes
+disagree with its config.
 
 torchrl does the windowing where it fits: :class:`~torchrl.envs.transforms.CatFrames`
 (``padding="same"``) builds the history indices and
@@ -27,8 +33,12 @@ re-queries the grid on its own reference frame ``o_t``, which no sliding-window 
 so :func:`compute_window_tracks` runs the tracker once per anchor.
 
 Example:
+    >>> from jopat_rl import JOPATConfig
     >>> from jopat_rl.data.windows import WindowSpec, window_indices
-    >>> idx = window_indices(20, WindowSpec())
+    >>> spec = WindowSpec.from_config(JOPATConfig.paper())
+    >>> spec
+    WindowSpec(history=2, future_offset=16, future_frames=2, track_horizon=19, action_horizon=19, complete_only=False)
+    >>> idx = window_indices(20, spec)
     >>> idx["history_index"][0].tolist(), idx["future_index"][0].tolist(), bool(idx["future_mask"][2])
     ([0, 0], [16, 17], True)
     >>> idx["future_mask"][3].item(), idx["track_mask"][0].all().item(), idx["track_index"][18, -1].item()
@@ -58,14 +68,24 @@ class ShortEpisodeError(ValueError):
 
 @dataclass(frozen=True)
 class WindowSpec:
-    """Window sizes. ``future_offset`` = H, ``track_horizon`` = H_p, ``action_horizon`` = K."""
+    """Window sizes. ``future_offset`` = H, ``track_horizon`` = H_p, ``action_horizon`` = K.
 
-    history: int = 2
-    future_offset: int = 16
-    future_frames: int = 2
-    track_horizon: int = 19
-    action_horizon: int = 19
+    There are no size defaults: a spec written by hand could silently disagree with the model
+    it feeds. Build it from the model config with :meth:`from_config`.
+    """
+
+    history: int
+    future_offset: int
+    future_frames: int
+    track_horizon: int
+    action_horizon: int
     complete_only: bool = False
+
+    def __post_init__(self):
+        for name in ("history", "future_offset", "future_frames", "track_horizon", "action_horizon"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"WindowSpec.{name}={v!r} must be an integer >= 1")
 
     @property
     def span(self) -> int:
@@ -91,7 +111,7 @@ def check_shape(key: str, value, expected: Sequence, dtype: torch.dtype | None =
         raise ValueError(f"{key}: expected dtype {dtype}, got {value.dtype}")
 
 
-def anchor_steps(num_frames: int, spec: WindowSpec = WindowSpec(), episode: str | int = "?") -> torch.Tensor:
+def anchor_steps(num_frames: int, spec: WindowSpec, episode: str | int = "?") -> torch.Tensor:
     """Anchor steps ``t`` of an episode of ``num_frames`` frames (see module docstring)."""
     last = num_frames - 1 - (spec.span if spec.complete_only else 1)
     if last < 0:
@@ -108,11 +128,11 @@ def _done_td(index: torch.Tensor) -> TensorDict:
     return TensorDict({"i": index.view(1, T, 1), ("next", "done"): done}, [1, T]).refine_names(None, "time")
 
 
-def window_indices(num_frames: int, spec: WindowSpec = WindowSpec(), anchors: torch.Tensor | None = None,
+def window_indices(num_frames: int, spec: WindowSpec, anchors: torch.Tensor | None = None,
                    episode: str | int = "?") -> TensorDict:
     """Per-anchor frame/action indices and masks, as a TensorDict of batch ``[n_anchors]``.
 
-    Keys: ``step`` ``[n]``, ``history_index`` ``[n, 2]``, ``future_index`` ``[n, F]``, ``future_mask``
+    Keys: ``step`` ``[n]``, ``history_index`` ``[n, history]``, ``future_index`` ``[n, F]``, ``future_mask``
     ``[n]``, ``track_index`` ``[n, H_p]``, ``track_mask``, ``action_index`` ``[n, K]``, ``action_mask``.
     """
     from torchrl.envs.transforms import ActionChunkTransform, CatFrames
@@ -137,7 +157,7 @@ def window_indices(num_frames: int, spec: WindowSpec = WindowSpec(), anchors: to
     }, [len(anchors)])
 
 
-def compute_window_tracks(frames, tracker: Callable, queries: torch.Tensor, spec: WindowSpec = WindowSpec(),
+def compute_window_tracks(frames, tracker: Callable, queries: torch.Tensor, spec: WindowSpec,
                           anchors: torch.Tensor | None = None, episode: str | int = "?",
                           progress: Callable[[int], None] | None = None) -> TensorDict:
     """Run ``tracker(frames[t : t+H_p+1], queries)`` for every anchor ``t``.
@@ -169,7 +189,7 @@ def compute_window_tracks(frames, tracker: Callable, queries: torch.Tensor, spec
     return TensorDict({K.TRACKS: tracks, K.VISIBILITY: vis, K.TRACK_MASK: mask, "step": anchors.clone()}, [n])
 
 
-def build_window_samples(episode: TensorDict, window_tracks: TensorDict | None, spec: WindowSpec = WindowSpec(),
+def build_window_samples(episode: TensorDict, window_tracks: TensorDict | None, spec: WindowSpec,
                          *, action_dim: int | None = None, frames: str = "pixels", frame_offset: int = 0,
                          episode_id: int | str = "?", on_short: str = "raise",
                          pixels_key: str = K.PIXELS, action_key: str = K.ACTION) -> TensorDict | None:
@@ -189,9 +209,11 @@ def build_window_samples(episode: TensorDict, window_tracks: TensorDict | None, 
     Example:
         >>> import torch
         >>> from tensordict import TensorDict
+        >>> from jopat_rl import JOPATConfig
+        >>> spec = WindowSpec.from_config(JOPATConfig.tiny())
         >>> ep = TensorDict({"pixels": torch.zeros(30, 3, 8, 8, dtype=torch.uint8),
         ...                  "action": torch.randn(30, 4)}, [30])
-        >>> s = build_window_samples(ep, None)
+        >>> s = build_window_samples(ep, None, spec)
         >>> s.batch_size, s["pixels_history"].shape, s["action_chunk"].shape
         (torch.Size([29]), torch.Size([29, 2, 3, 8, 8]), torch.Size([29, 19, 4]))
     """

@@ -12,6 +12,12 @@ their action error is masked out. Their action values therefore reach neither th
 any gradient; this is ``L_V`` of the paper. Padding masks drop chunk steps, track steps and
 future frames that run past an episode's end.
 
+The window shapes come from the world model's :class:`~jopat_rl.JOPATConfig` (build the data
+with :meth:`WindowSpec.from_config(cfg) <jopat_rl.data.windows.WindowSpec.from_config>`): a batch
+whose ``pixels_history``, ``future_pixels``, ``action_chunk``, ``tracks`` or ``visibility`` has
+another shape is refused before any compute, naming the key, the expected and the found shape
+and the config fields behind it.
+
 Examples:
     >>> import torch
     >>> from tensordict import TensorDict
@@ -133,6 +139,34 @@ class JOPATLoss(LossModule):
             out.append(k.visibility)
         return out
 
+    # --- window shapes ----------------------------------------------------------------------------
+    def _check_windows(self, td: TensorDictBase) -> None:
+        """Refuse windows built for another config (e.g. another ``action_horizon`` or ``track_horizon``)."""
+        k, cfg = self.tensor_keys, self.world_model.cfg
+        s = cfg.image_size
+        expected = [
+            (k.pixels_history, (cfg.obs_history, 3, s, s), f"obs_history={cfg.obs_history}, image_size={s}"),
+            (k.action_chunk, (cfg.action_horizon, cfg.action_dim),
+             f"action_horizon (K)={cfg.action_horizon}, action_dim={cfg.action_dim}"),
+        ]
+        if cfg.has_latent and td.get(k.future_latent, None) is None:
+            expected.append((k.future_pixels, (cfg.latent_frames, 3, s, s),
+                             f"latent_frames={cfg.latent_frames}, image_size={s}"))
+        track = f"track_horizon (H_p)={cfg.track_horizon}, track_grid={cfg.track_grid} (N={cfg.num_track_points})"
+        if cfg.has_track:
+            expected.append((k.tracks, (cfg.track_horizon, cfg.num_track_points, 2), track))
+        if cfg.has_visibility:
+            expected.append((k.visibility, (cfg.track_horizon, cfg.num_track_points), track))
+        for key, shape, fields in expected:
+            value = td.get(key, None)
+            if value is None:  # a missing key is named where it is required
+                continue
+            try:
+                check_shape(str(key), value, shape)
+            except ValueError as err:
+                raise ValueError(f"{err}: the world model's JOPATConfig has {fields}; build the windows with "
+                                 f"WindowSpec.from_config(cfg) of the model's config") from None
+
     # --- targets ------------------------------------------------------------------------------
     def _targets(self, td: TensorDictBase, b: int) -> tuple[dict, dict]:
         """Clean normalised targets ``x0`` and validity masks per modality."""
@@ -174,6 +208,7 @@ class JOPATLoss(LossModule):
         if tensordict.batch_dims != 1:
             tensordict = tensordict.reshape(-1)
         b = tensordict.batch_size[0]
+        self._check_windows(tensordict)
         pixels = require(tensordict, k.pixels_history)
         state = require(tensordict, k.state) if cfg.state_dim > 0 else None
         task = require(tensordict, k.task_index) if cfg.task_conditioning != "none" else None
