@@ -13,8 +13,12 @@ from hydra import compose, initialize_config_dir
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import torch  # noqa: E402
+
 from recipes.common import builders  # noqa: E402
 from recipes.common.recipe_config import RecipeConfigError  # noqa: E402
+
+_make_folder_data = builders.make_folder_data  # the fixture below replaces it for the recipe-level tests
 
 
 def _cfg(recipe, overrides, name="config"):
@@ -103,3 +107,120 @@ def test_unknown_key_is_refused_by_hydra():
 
     with pytest.raises(ConfigCompositionException, match="finetune.stepz"):
         _cfg("finetune", ["finetune.stepz=3"])
+
+
+def test_paper_configs_use_the_train_config_paper_presets():
+    """The paper yamls' optimisation is TrainConfig.paper_* on 8 processes (one source of the paper's values)."""
+    from jopat_rl.training import TrainConfig
+    from recipes.common.checks import train_config
+
+    fields = ("lr", "weight_decay", "betas", "schedule", "warmup_steps", "batch_size")
+    for recipe, name, stage, preset in (("pretrain", "paper_libero90", "pretrain", TrainConfig.paper_pretrain),
+                                        ("pretrain", "paper_droid_so101", "pretrain", TrainConfig.paper_pretrain),
+                                        ("finetune", "paper_libero", "finetune", TrainConfig.paper_finetune)):
+        tc, paper = train_config(_cfg(recipe, [], name=name)[stage], 0), preset(world_size=8)
+        assert {f: getattr(tc, f) for f in fields} == {f: getattr(paper, f) for f in fields}, name
+
+
+def test_stage_batch_size_reaches_the_train_config():
+    from recipes.common.checks import train_config
+
+    cfg = _cfg("quickstart", ["pretrain.batch_size=8", "finetune.batch_size=12"])
+    assert train_config(cfg.pretrain, 0).batch_size == 8 and train_config(cfg.finetune, 0).batch_size == 12
+
+
+# ------------------------------------------------------------------ model.action_dim: from the data
+def _data(action_dim):
+    return builders.MetaWorldData(None, None, torch.zeros(10, action_dim), None, {})
+
+
+def test_action_dim_is_taken_from_the_data_unless_given():
+    from recipes.common import stages
+
+    cfg = _cfg("finetune", [])
+    assert cfg.model.action_dim is None
+    assert stages.cfg_model(cfg, _data(6)).action_dim == 6  # null: from the demo actions
+    assert stages.cfg_model(cfg, _data(4), preset="paper").action_dim == 4  # the paper preset's 7 does not win
+    assert stages.cfg_model(_cfg("finetune", ["model.action_dim=6"]), _data(6)).action_dim == 6
+    with pytest.raises(RecipeConfigError, match=r"model.action_dim=7, but the data \(data.kind=metaworld\) has "
+                                                r"4-d actions"):
+        stages.cfg_model(_cfg("finetune", ["model.action_dim=7"]), _data(4))
+
+
+def test_action_dim_of_action_free_windows_comes_from_the_stored_chunks(tmp_path):
+    from tensordict import TensorDict
+
+    from jopat_rl import JOPATConfig
+    from jopat_rl.data.buffers import FrameStore, samples_from_source, window_buffer
+    from jopat_rl.data.sources import EpisodeListSource
+    from jopat_rl.data.windows import WindowSpec
+    from recipes.common import stages
+
+    ep = TensorDict({"pixels": torch.zeros(8, 3, 8, 8, dtype=torch.uint8), "action": torch.zeros(8, 5)}, [8])
+    store = FrameStore(8, tmp_path / "f")
+    v = samples_from_source(EpisodeListSource([ep]), None, store, WindowSpec.from_config(JOPATConfig.tiny()),
+                            action_dim=5, action_free=True)
+    data = builders.MetaWorldData(None, window_buffer(v, store, tmp_path / "v", batch_size=2), None, store, {})
+    assert stages.data_action_dim(data) == 5
+
+
+def test_video_folder_needs_model_action_dim_and_lerobot_must_match_it(tmp_path):
+    from test_sources import _make_lerobot
+
+    from jopat_rl import JOPATConfig
+
+    d = {"folder": str(tmp_path / "videos"), "fps": 10}
+    with pytest.raises(RecipeConfigError, match="model.action_dim: data.kind=video_folder holds no actions"):
+        _make_folder_data("video_folder", d, JOPATConfig.tiny(), tmp_path, 2, action_free=True)
+    _make_lerobot(tmp_path / "lerobot", n_eps=1, T=12, size=32)  # 4-d actions
+    d = {"repo_id": "local/jopat_test", "root": str(tmp_path / "lerobot")}
+    with pytest.raises(RecipeConfigError, match=r"model.action_dim=7, but the LeRobot dataset local/jopat_test has "
+                                                r"4-d actions"):
+        _make_folder_data("lerobot", d, JOPATConfig.tiny(), tmp_path, 2, action_free=False, action_dim=7)
+
+
+@pytest.fixture()
+def tiny_checkpoint(tmp_path):
+    from jopat_rl import JOPATConfig
+    from jopat_rl.modules import JOPATWorldModel
+
+    path = tmp_path / "model_ema.pt"
+    JOPATWorldModel(JOPATConfig.tiny(depth=1, action_dim=7)).save(path)
+    return path
+
+
+def test_init_from_with_another_action_dim_is_refused(tiny_checkpoint, tmp_path):
+    from jopat_rl import JOPATConfig
+
+    with pytest.raises(RecipeConfigError, match=rf"model.action_dim: the checkpoint init_from={tiny_checkpoint} has "
+                                                r"action_dim=7, but model.action_dim gives 4"):
+        builders.make_model(JOPATConfig.tiny(depth=1), init_from=tiny_checkpoint)
+    # through the finetune recipe: the synthetic demos are 4-d (the tiny preset's), the checkpoint 7-d
+    cfg = _cfg("finetune", ["data.kind=synthetic", "data.num_samples=4", "+model.depth=1",
+                            f"init_from={tiny_checkpoint}", f"run_dir={tmp_path}/run", "finetune.batch_size=2",
+                            "eval.episodes=0", "logger=none"])
+    with pytest.raises(RecipeConfigError, match=r"has action_dim=7, but the data \(data.kind=synthetic, 4-d actions\) "
+                                                r"gives 4"):
+        _main("finetune").run(cfg)
+
+
+def test_evaluate_refuses_a_checkpoint_with_another_action_dim(tiny_checkpoint, tmp_path):
+    cfg = _cfg("evaluate", [f"checkpoint={tiny_checkpoint}", "model.action_dim=4", f"run_dir={tmp_path}/ev"])
+    with pytest.raises(RecipeConfigError, match=rf"model.action_dim: the checkpoint {tiny_checkpoint} has "
+                                                r"action_dim=7, but model.action_dim=4 was given"):
+        _main("evaluate").run(cfg)
+    from recipes.evaluate import utils
+
+    class Env:  # the env's action size is the data an evaluation runs on
+        action_spec = torch.zeros(4)
+        closed = False
+
+        def close(self):
+            self.closed = True
+
+    env = Env()
+    model = utils.make_model(_cfg("evaluate", [f"checkpoint={tiny_checkpoint}"]))
+    factory = utils.check_action_dim(lambda **kw: env, model, tiny_checkpoint)
+    with pytest.raises(RecipeConfigError, match=r"has action_dim=7, but the env .* takes 4-d actions"):
+        factory(task="button-press-topdown-v3", seed=100)
+    assert env.closed

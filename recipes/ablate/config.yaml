@@ -17,6 +17,7 @@ arms: [pretrained]            # pretrained: video pretraining then finetuning; s
 
 model:
   preset: tiny
+  action_dim: null            # null: from the data's actions (Meta-World: 4); a value is checked against the data
 
 data:
   kind: metaworld

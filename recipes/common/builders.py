@@ -158,15 +158,24 @@ def make_metaworld_data(*, task: str | None, num_demos: int, video_tasks: Sequen
 
 
 def make_model(model_cfg: JOPATConfig, init_from: str | os.PathLike | None = None, use_ema: bool = True,
-               demo_actions: torch.Tensor | None = None, seed: int = 0):
+               demo_actions: torch.Tensor | None = None, seed: int = 0, action_dim_from: str = "model.action_dim"):
     """A world model, optionally initialised from a checkpoint, with the action normaliser fitted on
-    ``demo_actions`` (the normaliser is a buffer, so it travels with every checkpoint)."""
+    ``demo_actions`` (the normaliser is a buffer, so it travels with every checkpoint).
+
+    A checkpoint whose ``action_dim`` differs from ``model_cfg.action_dim`` is refused, naming both;
+    ``action_dim_from`` says where this run's value came from (the data, or the user's ``model.action_dim``)."""
     from jopat_rl.modules import JOPATWorldModel
     from jopat_rl.training.checkpoint import load_world_model
+    from recipes.common.recipe_config import RecipeConfigError
 
     torch.manual_seed(seed)
     if init_from:
         src = load_world_model(init_from, use_ema=use_ema)
+        if src.cfg.action_dim != model_cfg.action_dim:
+            raise RecipeConfigError(
+                f"model.action_dim: the checkpoint init_from={init_from} has action_dim={src.cfg.action_dim}, but "
+                f"{action_dim_from} gives {model_cfg.action_dim}: finetune on data with {src.cfg.action_dim}-d "
+                f"actions, or pretrain again with model.action_dim={model_cfg.action_dim}")
         model = JOPATWorldModel(model_cfg)
         try:
             model.load_state_dict(src.state_dict(), strict=True)
@@ -254,7 +263,8 @@ def make_synthetic_sampler(model_cfg: JOPATConfig, num_samples: int, batch_size:
 
 
 def make_synthetic_data(model_cfg: JOPATConfig, num_samples: int, batch_size: int, seed: int = 0) -> MetaWorldData:
-    """Synthetic demonstrations and their action-free twins (smoke tests, resume and DDP checks)."""
+    """Synthetic demonstrations and their action-free twins (smoke tests, resume and DDP checks), made with
+    ``model_cfg``'s windows and ``action_dim`` (synthetic data has no action size of its own)."""
     demo = make_synthetic_sampler(model_cfg, num_samples, batch_size, seed=seed)
     video = make_synthetic_sampler(model_cfg, num_samples, batch_size, seed=seed + 1, action_free=True)
 
@@ -263,35 +273,57 @@ def make_synthetic_data(model_cfg: JOPATConfig, num_samples: int, batch_size: in
             self.sample, self.batch_size = fn, batch_size
 
     return MetaWorldData(_RB(demo), _RB(video), demo.data["action_chunk"].reshape(-1, model_cfg.action_dim), None,
-                         {"kind": "synthetic", "demo_windows": num_samples, "video_windows": num_samples, "frames": 0})
+                         {"kind": "synthetic", "demo_windows": num_samples, "video_windows": num_samples, "frames": 0,
+                          "action_dim": model_cfg.action_dim})
 
 
 def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch_size: int, action_free: bool,
-                     progress: bool = True) -> MetaWorldData:
+                     progress: bool = True, action_dim: int | None = None) -> MetaWorldData:
     """Buffers from a folder of videos (``kind="video_folder"``, always action-free) or a local LeRobot v3
     dataset (``"lerobot"``); tracks from the source's default tracker (Lucas-Kanade), cached under
-    ``work_dir/tracks``. At paper scale, replace LK by CoTracker3 (``jopat_rl.tracks.cotracker``)."""
+    ``work_dir/tracks``. At paper scale, replace LK by CoTracker3 (``jopat_rl.tracks.cotracker``).
+
+    Windows: ``WindowSpec.from_config(model_cfg)``. ``action_dim`` is the user's ``model.action_dim``
+    (None: not given). A LeRobot dataset's own action width is used (and a different ``action_dim``
+    refused); a video folder has no actions, so its action-free windows need ``action_dim``.
+    ``info["action_dim"]`` records the width the windows were built with."""
+    from jopat_rl import keys as K
     from jopat_rl.data.buffers import FrameStore, samples_from_source, window_buffer
     from jopat_rl.data.sources import LeRobotSource, VideoFolderSource
     from jopat_rl.data.windows import WindowSpec
     from jopat_rl.data.track_cache import TrackCache, extract_tracks
+    from recipes.common.recipe_config import RecipeConfigError
 
     size = (model_cfg.image_size, model_cfg.image_size)
+    spec = WindowSpec.from_config(model_cfg)
     if kind == "video_folder":
+        if action_dim is None:
+            raise RecipeConfigError("model.action_dim: data.kind=video_folder holds no actions to take it from; set "
+                                    "model.action_dim to the action size of the robot you will finetune on")
         src, action_free = VideoFolderSource(d["folder"], size=size, fps=d.get("fps")), True
         name = Path(d["folder"]).name
     else:
         src = LeRobotSource(d["repo_id"], d["root"], camera_key=d.get("camera_key"), size=size)
         name = str(d["repo_id"]).replace("/", "_")
-    cache = Path(work_dir) / "tracks" / f"{kind}_{name}_{size[0]}px_g{model_cfg.track_grid[0]}"
-    extract_tracks(src, cache, spec=WindowSpec(), grid_size=model_cfg.track_grid[0], progress=progress)
+        first = src.load(next(iter(src.episode_ids()))).data
+        if K.ACTION in first.keys():
+            found = int(first[K.ACTION].shape[-1])
+            if action_dim is not None and int(action_dim) != found:
+                raise RecipeConfigError(f"model.action_dim={action_dim}, but the LeRobot dataset {d['repo_id']} has "
+                                        f"{found}-d actions: leave model.action_dim null to take it from the data")
+            action_dim = found
+        elif action_dim is None:
+            raise RecipeConfigError(f"model.action_dim: the LeRobot dataset {d['repo_id']} has no actions to take "
+                                    f"it from; set model.action_dim")
+    # the cache holds H_p track steps per anchor: caches for another track_horizon live apart
+    cache = Path(work_dir) / "tracks" / f"{kind}_{name}_{size[0]}px_g{model_cfg.track_grid[0]}_Hp{spec.track_horizon}"
+    extract_tracks(src, cache, spec=spec, grid_size=model_cfg.track_grid[0], progress=progress)
     frames = sum(src.load(e).data.batch_size[0] for e in src.episode_ids())
     (Path(work_dir) / "scratch").mkdir(parents=True, exist_ok=True)
     scratch = Path(tempfile.mkdtemp(prefix=f"run-{os.getpid()}-", dir=Path(work_dir) / "scratch"))
     store = FrameStore(frames, scratch_dir=scratch / "frames")
-    samples = samples_from_source(src, TrackCache(cache), store, WindowSpec(), action_dim=model_cfg.action_dim,
-                                  action_free=action_free)
+    samples = samples_from_source(src, TrackCache(cache), store, spec, action_dim=action_dim, action_free=action_free)
     rb = window_buffer(samples, store, scratch / "rb", batch_size=batch_size)
-    actions = None if action_free else samples["action_chunk"].reshape(-1, model_cfg.action_dim)
-    info = {"kind": kind, "windows": int(samples.batch_size[0]), "frames": frames}
+    actions = None if action_free else samples["action_chunk"].reshape(-1, action_dim)
+    info = {"kind": kind, "windows": int(samples.batch_size[0]), "frames": frames, "action_dim": int(action_dim)}
     return MetaWorldData(None if action_free else rb, rb if action_free else None, actions, store, info)

@@ -32,6 +32,8 @@ def check_model(c):
         return None
     overrides = OmegaConf.to_container(overrides, resolve=True)
     preset = overrides.pop("preset", "tiny")
+    if overrides.get("action_dim", 0) is None:  # null: taken from the data (stages.cfg_model)
+        overrides.pop("action_dim")
     if preset not in ("tiny", "paper"):
         c.add(f"model.preset: expected 'tiny' or 'paper', got {preset!r}")
         return None

@@ -7,6 +7,7 @@ Each stage is a plain function over an OmegaConf config, so ``quickstart`` (all 
 from __future__ import annotations
 
 import contextlib
+import warnings
 from pathlib import Path
 
 import torch
@@ -20,7 +21,14 @@ from recipes.common.checks import train_config
 
 def make_data(cfg, *, demos: bool = True, videos: bool = True, batch_size: int, progress: bool = True):
     """Replay buffers for ``data.kind``: ``metaworld`` (default, no download), ``synthetic``,
-    ``video_folder`` (action-free, LK tracks) or ``lerobot`` (demonstrations, LK tracks)."""
+    ``video_folder`` (action-free, LK tracks) or ``lerobot`` (demonstrations, LK tracks).
+
+    The windows are the model's (``WindowSpec.from_config(cfg_model(cfg))``). Building the data
+    reads only the model's shapes, never ``action_dim``: that comes from the data afterwards
+    (:func:`cfg_model` with ``data``). Synthetic data has no action size of its own; it is made
+    with ``model.action_dim`` or the preset's."""
+    from jopat_rl.data.windows import WindowSpec
+
     d = cfg.data
     kind = d.get("kind", "metaworld")
     if kind == "synthetic":
@@ -28,22 +36,91 @@ def make_data(cfg, *, demos: bool = True, videos: bool = True, batch_size: int, 
     if kind in ("video_folder", "lerobot"):
         with timeit("data"):
             return builders.make_folder_data(kind, dict(OmegaConf.to_container(d, resolve=True)), cfg_model(cfg),
-                                             cfg.work_dir, batch_size, action_free=not demos, progress=progress)
+                                             cfg.work_dir, batch_size, action_free=not demos, progress=progress,
+                                             action_dim=user_action_dim(cfg))
     with timeit("data"):
         return builders.make_metaworld_data(
             task=d.task if demos else None, num_demos=d.num_demos if demos else 0,
             video_tasks=list(d.video_tasks) if videos else [], videos_per_task=d.videos_per_task if videos else 0,
             steps=d.steps, camera=d.camera, image_size=cfg_model(cfg).image_size, grid_size=cfg_model(cfg).track_grid[0],
-            work_dir=cfg.work_dir, batch_size=batch_size, seed=d.seed, noise=d.noise, progress=progress)
+            work_dir=cfg.work_dir, batch_size=batch_size, seed=d.seed, noise=d.noise, progress=progress,
+            spec=WindowSpec.from_config(cfg_model(cfg)))
 
 
-def cfg_model(cfg, **extra):
-    """``JOPATConfig.<model.preset>(**model)``: ``preset`` is ``tiny`` (default, CPU) or ``paper``."""
+def user_action_dim(cfg) -> int | None:
+    """``model.action_dim`` as the user gave it; ``None`` when absent or null (then: from the data)."""
+    model = cfg.get("model") or {}
+    return model.get("action_dim", None)
+
+
+def data_action_dim(data) -> int | None:
+    """The width of the actions ``data`` holds (None if it cannot tell): the builder's
+    ``info["action_dim"]``, else the demonstration actions' last dim, else the last dim of the
+    stored ``action_chunk`` (action-free windows are built with the source's action width)."""
+    from jopat_rl import keys as K
+
+    found = getattr(data, "action_dim", None) or (getattr(data, "info", None) or {}).get("action_dim")
+    if found is None and getattr(data, "demo_actions", None) is not None:
+        found = data.demo_actions.shape[-1]
+    for rb in (getattr(data, "demo", None), getattr(data, "video", None)):
+        storage = getattr(rb, "storage", None)
+        if found is None and storage is not None and len(storage):
+            found = storage[0][K.ACTION_CHUNK].shape[-1]
+    return None if found is None else int(found)
+
+
+def resolve_action_dim(cfg, data) -> tuple[int, str]:
+    """``(action_dim, where it came from)``: ``model.action_dim`` if the user gave it, else the data's.
+
+    A user-given value that disagrees with the data's actions is refused, naming both."""
+    from recipes.common.recipe_config import RecipeConfigError
+
+    given, found = user_action_dim(cfg), data_action_dim(data)
+    kind = cfg.data.get("kind", "metaworld")
+    if given is not None and found is not None and int(given) != found:
+        raise RecipeConfigError(f"model.action_dim={given}, but the data (data.kind={kind}) has {found}-d actions: "
+                                f"leave model.action_dim null to take it from the data, or use {given}-d data")
+    if given is not None:
+        return int(given), f"model.action_dim={given}"
+    if found is None:
+        raise RecipeConfigError(f"model.action_dim: the data (data.kind={kind}) holds no actions to take it from; "
+                                f"set model.action_dim to the action size of the robot")
+    return found, f"the data (data.kind={kind}, {found}-d actions)"
+
+
+def cfg_model(cfg, data=None, **extra):
+    """``JOPATConfig.<model.preset>(**model)``: ``preset`` is ``tiny`` (default, CPU) or ``paper``.
+
+    ``model.action_dim`` is optional: absent or null, it is taken from ``data``'s actions
+    (:func:`resolve_action_dim`). Without ``data`` (the shape-only uses that build the data: image
+    size, track grid, windows) the preset's ``action_dim`` stands in for it."""
     from jopat_rl import JOPATConfig
 
     d = {**OmegaConf.to_container(cfg.model, resolve=True), **extra}
     preset = d.pop("preset", "tiny")
+    if d.get("action_dim", 0) is None:
+        d.pop("action_dim")
+    if data is not None:
+        d["action_dim"] = resolve_action_dim(cfg, data)[0]
     return getattr(JOPATConfig, preset)(**d)
+
+
+def _stage_model_cfg(cfg, data, model_cfg):
+    """The stage's model config with its ``action_dim`` resolved against ``data`` (and its source)."""
+    action_dim, source = resolve_action_dim(cfg, data)
+    model_cfg = cfg_model(cfg, data) if model_cfg is None else model_cfg.replace(action_dim=action_dim)
+    return model_cfg, source
+
+
+def _sized(sample, batch_size: int):
+    """``sample()`` returning exactly ``batch_size`` elements: a buffer shared by two stages is built
+    for the larger batch, so each stage asks for its own."""
+    def fn():
+        with warnings.catch_warnings():  # the buffer's own batch_size is overridden on purpose
+            warnings.filterwarnings("ignore", message="Got conflicting batch_sizes")
+            return sample(batch_size)
+
+    return fn
 
 
 def pretrain(cfg, data, run_dir: Path, logger=None, dist_info: DistInfo = DistInfo(), model_cfg=None,
@@ -51,12 +128,12 @@ def pretrain(cfg, data, run_dir: Path, logger=None, dist_info: DistInfo = DistIn
     """Action-free pretraining: every sample has ``is_action_free=True`` (action branch masked)."""
     from jopat_rl.training import train
 
-    model_cfg = model_cfg or cfg_model(cfg)
+    model_cfg, _ = _stage_model_cfg(cfg, data, model_cfg)
     model = builders.make_model(model_cfg, seed=cfg.seed)
     tc = train_config(cfg.pretrain, cfg.seed)
     with timeit("pretrain"):
-        res = train(model, data.sampler("video"), tc, run_dir, name="pretrain", logger=logger, dist_info=dist_info,
-                    recipe_config=OmegaConf.to_container(cfg, resolve=True), progress=progress)
+        res = train(model, _sized(data.sampler("video"), tc.batch_size), tc, run_dir, name="pretrain", logger=logger,
+                    dist_info=dist_info, recipe_config=OmegaConf.to_container(cfg, resolve=True), progress=progress)
     return res
 
 
@@ -65,13 +142,14 @@ def finetune(cfg, data, run_dir: Path, init_from=None, logger=None, dist_info: D
     """All branches on demonstrations, optionally mixed with action-free video (``finetune.demo_fraction``)."""
     from jopat_rl.training import train
 
-    model_cfg = model_cfg or cfg_model(cfg)
+    model_cfg, action_dim_from = _stage_model_cfg(cfg, data, model_cfg)
     use_ema = bool(cfg.finetune.get("use_ema", True))
     model = builders.make_model(model_cfg, init_from=init_from, use_ema=use_ema, demo_actions=data.demo_actions,
-                                seed=cfg.seed)
+                                seed=cfg.seed, action_dim_from=action_dim_from)
     tc = train_config(cfg.finetune, cfg.seed)
     frac = float(cfg.finetune.get("demo_fraction", 1.0))
-    sampler = data.sampler("mixed" if frac < 1.0 else "demo", demo_fraction=frac, batch_size=cfg.finetune.batch_size)
+    sampler = _sized(data.sampler("mixed" if frac < 1.0 else "demo", demo_fraction=frac, batch_size=tc.batch_size),
+                     tc.batch_size)
     with timeit("finetune"):
         res = train(model, sampler, tc, run_dir, name="finetune", logger=logger, dist_info=dist_info,
                     recipe_config=OmegaConf.to_container(cfg, resolve=True), progress=progress)

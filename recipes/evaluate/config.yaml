@@ -7,6 +7,8 @@ logger: csv
 num_threads: 1
 checkpoint: ???               # model_ema.pt (JOPATWorldModel.save) or checkpoints/ckpt_*.pt
 use_ema: true
+model:
+  action_dim: null            # optional: refuse a checkpoint with another action size (the env's is always checked)
 
 env:
   kind: metaworld             # metaworld | libero | so101

@@ -32,16 +32,47 @@ def validate(cfg) -> None:
         c.add(f"eval.seeds: expected a non-empty list of integers, got {list(seeds)}")
     c.integer("eval.episodes", 1)
     c.integer("eval.num_envs", 1)
+    if c.get("model.action_dim", None) is not None:
+        c.integer("model.action_dim", 1)
     c.raise_if_any()
 
 
 def make_model(cfg):
+    """The checkpoint's model; a user-given ``model.action_dim`` that differs from the checkpoint's is refused."""
     from jopat_rl.training import load_world_model
+    from recipes.common.recipe_config import RecipeConfigError
 
-    return load_world_model(cfg.checkpoint, use_ema=bool(cfg.use_ema))
+    model = load_world_model(cfg.checkpoint, use_ema=bool(cfg.use_ema))
+    given = (cfg.get("model") or {}).get("action_dim", None)
+    if given is not None and int(given) != model.cfg.action_dim:
+        raise RecipeConfigError(f"model.action_dim: the checkpoint {cfg.checkpoint} has action_dim="
+                                f"{model.cfg.action_dim}, but model.action_dim={given} was given")
+    return model
+
+
+def check_action_dim(factory, model, checkpoint):
+    """Wrap an env factory so that an env whose actions are not ``model.cfg.action_dim``-d is refused
+    (the env is the data an evaluation runs on)."""
+    from recipes.common.recipe_config import RecipeConfigError
+
+    def checked(**kwargs):
+        env = factory(**kwargs)
+        found = int(env.action_spec.shape[-1])
+        if found != model.cfg.action_dim:
+            env.close()
+            raise RecipeConfigError(f"model.action_dim: the checkpoint {checkpoint} has action_dim="
+                                    f"{model.cfg.action_dim}, but the env ({kwargs}) takes {found}-d actions")
+        return env
+
+    return checked
 
 
 def make_env_factory(cfg, model):
+    """The env factory for ``env.kind``, refusing envs whose action size differs from the checkpoint's."""
+    return check_action_dim(_env_factory(cfg, model), model, cfg.checkpoint)
+
+
+def _env_factory(cfg, model):
     from torchrl.envs import InitTracker
 
     from recipes.common import builders

@@ -13,6 +13,7 @@ init_from: null               # runs/pretrain/model_ema.pt or a checkpoints/ckpt
 model:
   preset: tiny
   variant: joint
+  action_dim: null            # null: from the data's actions (Meta-World: 4); a value is checked against the data
 
 data:
   kind: metaworld

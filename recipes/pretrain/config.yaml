@@ -12,6 +12,7 @@ progress: true
 model:
   preset: tiny
   variant: joint
+  action_dim: null            # null: from the data's actions (Meta-World: 4); a value is checked against the data
 
 data:
   kind: metaworld             # metaworld | synthetic | video_folder | lerobot

@@ -7,7 +7,7 @@ defaults:
   - _self_
 run_dir: runs/pretrain_droid
 model:
-  action_dim: 4               # SO-101 ee_delta actions [dx, dy, dz, grasp]
+  action_dim: 4               # SO-101 ee_delta actions [dx, dy, dz, grasp]; a video folder has none to read
 data:
   kind: video_folder
   folder: ???

@@ -13,6 +13,7 @@ progress: true
 
 model:                        # overrides of JOPATConfig.tiny() (64x64, 10x10 grid, depth 4, hidden 128)
   variant: joint
+  action_dim: null            # null: from the data's actions (Meta-World: 4); a value is checked against the data
 
 data:
   task: button-press-topdown-v3
