@@ -32,6 +32,8 @@ def check_model(c):
         return None
     overrides = OmegaConf.to_container(overrides, resolve=True)
     preset = overrides.pop("preset", "tiny")
+    if overrides.get("action_dim", 0) is None:  # null: taken from the data (stages.cfg_model)
+        overrides.pop("action_dim")
     if preset not in ("tiny", "paper"):
         c.add(f"model.preset: expected 'tiny' or 'paper', got {preset!r}")
         return None
@@ -123,10 +125,12 @@ def check_eval(c) -> None:
 
 
 def train_config(stage, seed: int):
+    """The stage's :class:`~jopat_rl.training.TrainConfig` (``batch_size`` included, per process);
+    the other keys of a stage (``demo_fraction``, ``init_from``, ``use_ema``) are not optimisation."""
     from omegaconf import OmegaConf
 
     from jopat_rl.training import TrainConfig
 
     d = OmegaConf.to_container(stage, resolve=True)
-    d = {k: v for k, v in d.items() if k not in ("batch_size", "demo_fraction", "init_from", "use_ema")}
+    d = {k: v for k, v in d.items() if k not in ("demo_fraction", "init_from", "use_ema")}
     return TrainConfig.from_mapping({**d, "seed": seed})
