@@ -7,15 +7,23 @@ from collections.abc import Sequence
 import torch
 
 
-def check_shape(key: str, x: torch.Tensor, trailing: Sequence[int], batch_dims: int = 1) -> None:
-    """Raise ``ValueError`` unless ``x`` is ``[*batch, *trailing]`` with ``batch_dims`` leading dims."""
-    trailing = tuple(int(t) for t in trailing)
-    want_ndim = batch_dims + len(trailing)
+def check_shape(key: str, x: torch.Tensor, trailing: Sequence[int | None], batch_dims: int = 1, *,
+                dtype: torch.dtype | None = None, where: str | None = None) -> None:
+    """Raise ``ValueError`` unless ``x`` is ``[*batch, *trailing]`` with ``batch_dims`` leading dims.
+
+    ``None`` in ``trailing`` accepts any size there. The message names ``key`` (or ``where``, e.g.
+    ``"episode 3 pixels"``), the expected shape and the shape found; with ``dtype`` the dtype is checked too.
+    """
+    name = f"key {key!r}" if where is None else where
+    want = ["B"] * batch_dims + ["*" if t is None else str(int(t)) for t in trailing]
     if not isinstance(x, torch.Tensor):
-        raise TypeError(f"key {key!r}: expected a tensor of shape [B, {', '.join(map(str, trailing))}], got {type(x)}")
-    if x.ndim != want_ndim or tuple(x.shape[batch_dims:]) != trailing:
-        expected = "[" + ", ".join(["B"] * batch_dims + [str(t) for t in trailing]) + "]"
-        raise ValueError(f"key {key!r}: expected shape {expected}, got {list(x.shape)}")
+        raise TypeError(f"{name}: expected a tensor of shape [{', '.join(want)}], got {type(x)}")
+    tail = tuple(x.shape[batch_dims:])
+    ok = x.ndim == batch_dims + len(trailing) and all(t is None or int(t) == s for t, s in zip(trailing, tail))
+    if not ok:
+        raise ValueError(f"{name}: expected shape [{', '.join(want)}], got {list(x.shape)}")
+    if dtype is not None and x.dtype != dtype:
+        raise ValueError(f"{name}: expected dtype {dtype}, got {x.dtype}")
 
 
 def check_uint8(key: str, x: torch.Tensor) -> None:

@@ -49,15 +49,16 @@ from __future__ import annotations
 import logging
 import warnings
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Callable
 
 import torch
 from tensordict import TensorDict
 
 from jopat_rl import keys as K
+from jopat_rl.validation import check_shape
 
 __all__ = ["WindowSpec", "ShortEpisodeError", "anchor_steps", "window_indices",
-           "compute_window_tracks", "build_window_samples", "check_shape"]
+           "compute_window_tracks", "build_window_samples"]
 
 log = logging.getLogger(__name__)
 
@@ -98,17 +99,6 @@ class WindowSpec:
         ``latent_frames``, ``track_horizon`` (H_p) and ``action_horizon`` (K) come from the config."""
         return cls(history=cfg.obs_history, future_offset=cfg.future_offset, future_frames=cfg.latent_frames,
                    track_horizon=cfg.track_horizon, action_horizon=cfg.action_horizon, complete_only=complete_only)
-
-
-def check_shape(key: str, value, expected: Sequence, dtype: torch.dtype | None = None) -> None:
-    """Raise ``ValueError`` naming ``key`` unless ``value.shape`` matches ``expected`` (None = any)."""
-    shape = tuple(value.shape)
-    ok = len(shape) == len(expected) and all(e is None or e == s for e, s in zip(expected, shape))
-    if not ok:
-        exp = "[" + ", ".join("*" if e is None else str(e) for e in expected) + "]"
-        raise ValueError(f"{key}: expected shape {exp}, got {list(shape)}")
-    if dtype is not None and value.dtype != dtype:
-        raise ValueError(f"{key}: expected dtype {dtype}, got {value.dtype}")
 
 
 def anchor_steps(num_frames: int, spec: WindowSpec, episode: str | int = "?") -> torch.Tensor:
@@ -220,7 +210,7 @@ def build_window_samples(episode: TensorDict, window_tracks: TensorDict | None, 
     if pixels_key not in episode.keys():
         raise KeyError(f"episode {episode_id}: missing key {pixels_key!r}; has {sorted(map(str, episode.keys()))}")
     px = episode.get(pixels_key)
-    check_shape(f"episode {episode_id} {pixels_key}", px, (None, 3, None, None), torch.uint8)
+    check_shape(pixels_key, px, (None, 3, None, None), 0, dtype=torch.uint8, where=f"episode {episode_id} {pixels_key}")
     T = px.shape[0]
     try:
         idx = window_indices(T, spec, episode=episode_id)
@@ -244,7 +234,7 @@ def build_window_samples(episode: TensorDict, window_tracks: TensorDict | None, 
         raise ValueError(f"frames: expected 'pixels' or 'index', got {frames!r}")
     if has_action:
         act = episode.get(action_key)
-        check_shape(f"episode {episode_id} {action_key}", act, (T, action_dim))
+        check_shape(action_key, act, (T, action_dim), 0, where=f"episode {episode_id} {action_key}")
         out[K.ACTION_CHUNK] = act[idx["action_index"]].float()
     else:
         if action_dim is None:
@@ -254,7 +244,8 @@ def build_window_samples(episode: TensorDict, window_tracks: TensorDict | None, 
         if window_tracks.batch_size[0] != n or not torch.equal(window_tracks["step"], idx["step"]):
             raise ValueError(f"episode {episode_id}: window_tracks step: expected anchors {idx['step'].tolist()[:5]}... "
                              f"(n={n}), got n={window_tracks.batch_size[0]}")
-        check_shape(f"episode {episode_id} {K.TRACKS}", window_tracks[K.TRACKS], (n, spec.track_horizon, None, 2))
+        check_shape(K.TRACKS, window_tracks[K.TRACKS], (n, spec.track_horizon, None, 2), 0,
+                    where=f"episode {episode_id} {K.TRACKS}")
         for k in (K.TRACKS, K.VISIBILITY, K.TRACK_MASK):
             out[k] = window_tracks[k]
         if not torch.equal(window_tracks[K.TRACK_MASK], idx["track_mask"]):
