@@ -205,7 +205,8 @@ def main(argv=None) -> str:
         print(f"  data {preset}: {data_rows[-1]['samples_s']:.1f} samples/s", file=sys.stderr, flush=True)
     lines = list(header) + [f"load average at end: {load_average()}", ""]
     lines += [
-        "| preset | batch | n | step median ms | step p90 ms | model samples/s | TFLOP/step (3x fwd) | achieved TFLOP/s | of bf16 peak | data samples/s (mixed buffer) | data/model | bottleneck |",
+        "| preset | batch | n | step median ms | step p90 ms | model samples/s | TFLOP/step (3x fwd) "
+        "| achieved TFLOP/s | of bf16 peak | data samples/s (mixed buffer) | data/model | bottleneck |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for m, d in zip(model_rows, data_rows):

@@ -2,10 +2,10 @@
 
 import pytest
 import torch
-from jopat_rl.data.synthetic import make_synthetic_batch as make_batch
 from tensordict import TensorDict
 
 from jopat_rl import JOPATConfig
+from jopat_rl.data.synthetic import make_synthetic_batch as make_batch
 from jopat_rl.modules import JOPATWorldModel, make_jopat_policy
 from jopat_rl.objectives import JOPATLoss
 

@@ -2,9 +2,9 @@
 
 import pytest
 import torch
-from jopat_rl.data.synthetic import make_synthetic_batch as make_batch
 
 from jopat_rl import VARIANTS, JOPATConfig
+from jopat_rl.data.synthetic import make_synthetic_batch as make_batch
 from jopat_rl.modules import JOPATWorldModel
 from jopat_rl.objectives import JOPATLoss
 

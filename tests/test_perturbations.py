@@ -12,8 +12,15 @@ import torch  # noqa: E402
 
 from jopat_rl.envs.metaworld import make_metaworld_env  # noqa: E402
 from jopat_rl.envs.perturbations import (  # noqa: E402
-    CameraJitter, InsertBody, Lighting, Perturbation, Recolour, WidenInitRange, make_perturbation,
-    parse_perturbations)
+    CameraJitter,
+    InsertBody,
+    Lighting,
+    Perturbation,
+    Recolour,
+    WidenInitRange,
+    make_perturbation,
+    parse_perturbations,
+)
 from jopat_rl.experts import make_metaworld_expert  # noqa: E402
 from jopat_rl.tracks.sim_ground_truth import Anchors, SimGroundTruthTracker  # noqa: E402
 

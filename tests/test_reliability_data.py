@@ -12,15 +12,15 @@ import pyarrow.parquet as pq  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
+from test_sources import _make_lerobot  # noqa: E402
 
 from jopat_rl import JOPATConfig  # noqa: E402
 from jopat_rl import keys as K  # noqa: E402
 from jopat_rl.data.episode import DataError  # noqa: E402
 from jopat_rl.data.sources import EpisodeListSource, LeRobotSource, VideoFolderSource  # noqa: E402
+from jopat_rl.data.track_cache import TrackCache, extract_tracks  # noqa: E402
 from jopat_rl.data.video import CorruptVideoError, decode_video  # noqa: E402
 from jopat_rl.data.windows import ShortEpisodeError, WindowSpec, build_window_samples  # noqa: E402
-from jopat_rl.data.track_cache import TrackCache, extract_tracks  # noqa: E402
-from test_sources import _make_lerobot  # noqa: E402
 
 SPEC = WindowSpec.from_config(JOPATConfig.paper())
 

@@ -12,9 +12,9 @@ from tensordict import TensorDict  # noqa: E402
 from torchrl.data import Bounded, Categorical, Composite, Unbounded  # noqa: E402
 from torchrl.envs import EnvBase  # noqa: E402
 
+from jopat_rl.envs.fault_guard import FAULT_CODE, FaultGuard  # noqa: E402
 from jopat_rl.envs.metaworld import make_metaworld_env  # noqa: E402
 from jopat_rl.envs.perturbations import InjectedSimFault, SimFault  # noqa: E402
-from jopat_rl.envs.fault_guard import FAULT_CODE, FaultGuard  # noqa: E402
 from jopat_rl.evaluation import evaluate  # noqa: E402
 from jopat_rl.experts import make_metaworld_expert  # noqa: E402
 

@@ -8,10 +8,17 @@ import torch
 
 from jopat_rl import JOPATConfig
 from jopat_rl.modules import JOPATWorldModel
-from jopat_rl.training import EMA, CheckpointManager, TrainConfig, ema_decay_at, load_world_model, lr_multiplier
-from jopat_rl.training import make_lr_schedule
-from recipes.common.builders import make_synthetic_sampler
+from jopat_rl.training import (
+    EMA,
+    CheckpointManager,
+    TrainConfig,
+    ema_decay_at,
+    load_world_model,
+    lr_multiplier,
+    make_lr_schedule,
+)
 from jopat_rl.training.trainer import train
+from recipes.common.builders import make_synthetic_sampler
 
 
 @pytest.fixture(autouse=True)

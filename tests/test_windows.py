@@ -7,8 +7,14 @@ from tensordict import TensorDict
 
 from jopat_rl import JOPATConfig
 from jopat_rl import keys as K
-from jopat_rl.data.windows import (ShortEpisodeError, WindowSpec, anchor_steps, build_window_samples,
-                                   compute_window_tracks, window_indices)
+from jopat_rl.data.windows import (
+    ShortEpisodeError,
+    WindowSpec,
+    anchor_steps,
+    build_window_samples,
+    compute_window_tracks,
+    window_indices,
+)
 from jopat_rl.tracks.base import TrackResult
 
 SPEC = WindowSpec.from_config(JOPATConfig.paper())  # H = 16, H_p = K = 19

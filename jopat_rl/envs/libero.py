@@ -24,7 +24,6 @@ Example (slow: 6-10 s to build):
 
 from __future__ import annotations
 
-
 from torchrl.envs import Compose, EnvBase, InitTracker, RenameTransform, TransformedEnv
 
 from jopat_rl.keys import PIXELS, STATE

@@ -33,7 +33,7 @@ class LossHistory(Sequence):
             self.append(r)
 
     def append(self, row: dict) -> None:
-        for k, v in row.items():
+        for k in row:
             if k not in self._cols:
                 self._cols[k], self._start[k] = array("d"), self._n
         for k, col in self._cols.items():

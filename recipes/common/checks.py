@@ -82,7 +82,8 @@ def check_stage(c, name: str) -> None:
 
 
 def check_data(c, need_demos: bool = True, need_video: bool = False) -> None:
-    kind = c.choice("data.kind", ("metaworld", "synthetic", "video_folder", "lerobot")) if "kind" in (c.get("data", {}) or {}) else "metaworld"
+    has_kind = "kind" in (c.get("data", {}) or {})
+    kind = c.choice("data.kind", ("metaworld", "synthetic", "video_folder", "lerobot")) if has_kind else "metaworld"
     if kind == "synthetic":
         c.integer("data.num_samples", 1)
         c.integer("data.seed", 0)
