@@ -55,6 +55,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
+from jopat_rl.atomic import atomic_write_text
 from jopat_rl.config import JOPATConfig
 from jopat_rl.data.windows import ShortEpisodeError, WindowSpec, anchor_steps, compute_window_tracks
 from jopat_rl.tracks.grid import query_grid
@@ -151,9 +152,7 @@ class TrackCache:
         return True
 
     def mark_skipped(self, episode_id: int, reason: str) -> None:
-        tmp = self.root / f".tmp-skip_{int(episode_id):06d}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        tmp.write_text(json.dumps({"episode": int(episode_id), "reason": reason}))
-        os.replace(tmp, self.skip_marker(episode_id))
+        atomic_write_text(self.skip_marker(episode_id), json.dumps({"episode": int(episode_id), "reason": reason}))
 
 
 def extract_tracks(source, cache_root: str | os.PathLike, tracker=None, *, spec: WindowSpec,
