@@ -6,6 +6,7 @@ from functools import partial  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+import torch  # noqa: E402
 
 from jopat_rl.data.collect import collect_demos  # noqa: E402
 from jopat_rl.envs.metaworld import make_metaworld_env  # noqa: E402
@@ -90,6 +91,34 @@ def test_sim_state_for_ground_truth_tracks(tmp_path):
     assert item["observation.sim.cam_extrinsics"].shape == (4, 4)
     quat_norm = item["observation.sim.body_xquat"].norm(dim=-1)
     assert np.allclose(quat_norm.numpy(), 1.0, atol=1e-4)
+    # the physics state is stored as float64 (lerobot's __getitem__ hands it out as float32; the
+    # column itself is exact), so the ground-truth tracker can replay it
+    assert ds.features["observation.sim.physics_state"]["dtype"] == "float64"
+    phys = np.asarray(ds.hf_dataset.with_format(None)[3]["observation.sim.physics_state"])
+    assert phys.dtype == np.float64
+    np.testing.assert_allclose(item["observation.sim.physics_state"].numpy(), phys, rtol=1e-6)
+    env = factory()
+    try:
+        from jopat_rl.tracks.sim_ground_truth import get_physics_state, set_physics_state
+
+        set_physics_state(env.mj_model, env.mj_data, phys)
+        np.testing.assert_array_equal(get_physics_state(env.mj_model, env.mj_data), phys)
+    finally:
+        env.close()
     with pytest.raises(ValueError, match="sim_state=True"):
         collect_demos(partial(make_metaworld_env, "reach-v3", pixels=False), make_metaworld_expert("reach-v3"),
                       tmp_path / "x", num_episodes=1, keep_sim_state=True, progress=False)
+
+
+def test_collect_trajectory_is_reproducible_with_a_noisy_expert():
+    """The collection core re-seeds the env and the expert's action noise: same seed, same trajectory."""
+    from jopat_rl.data.collect import collect_trajectory
+
+    env = make_metaworld_env("push-v3", pixels=False, max_steps=8)
+    expert = make_metaworld_expert("push-v3", noise=0.3)
+    try:
+        a, b, c = (collect_trajectory(env, expert, seed=s, frames_per_batch=8) for s in (4, 4, 5))
+    finally:
+        env.close()
+    assert a.batch_size[0] == 8 and torch.equal(a["action"], b["action"]) and torch.equal(a["state"], b["state"])
+    assert not torch.equal(a["action"], c["action"])

@@ -67,6 +67,24 @@ def test_ground_truth_projection_lands_on_the_gripper(env):
     assert d < 6, f"projected hand at ({u:.1f}, {v:.1f}) is {d:.1f} px from any red robot pixel"
 
 
+def test_sim_state_physics_vector_and_settable_layout():
+    from jopat_rl.tracks.sim_ground_truth import physics_state_size
+
+    e = MetaWorldEnv("push-v3", seed=2, pixels=False, sim_state=True, layout=3)
+    try:
+        td = e.reset()
+        phys = td["sim", "physics_state"]
+        assert phys.dtype == torch.float64 and phys.shape == (physics_state_size(e.mj_model),)
+        assert e.current_layout == 3 and e.num_layouts == 50 and e.fps == 80.0
+        e.layout = 7
+        obj7 = e.reset()[STATE][4:7]
+        assert e.current_layout == 7 and not torch.allclose(obj7, td[STATE][4:7])
+        with pytest.raises(ValueError, match="layout must be in"):
+            e.layout = 50
+    finally:
+        e.close()
+
+
 def test_seeded_layouts_are_reproducible_and_vary():
     a, b = MetaWorldEnv("push-v3", seed=3, pixels=False), MetaWorldEnv("push-v3", seed=3, pixels=False)
     try:

@@ -225,3 +225,83 @@ def test_metaworld_gt_tracks_match_rendered_markers():
     finally:
         gt.close()
         env.close()
+
+
+def test_metaworld_env_tracks_live_in_the_upright_image():
+    """MetaWorldEnv (defaults) rotates the corner camera upright; the tracker built from it works in
+    that image: the replayed physics state renders what the env had live, the tracker's camera is
+    the env's ("sim", "cam_intrinsics"/"cam_extrinsics"), depth/segmentation are rotated like RGB,
+    and a point on the hand follows where the env's own camera model puts it."""
+    pytest.importorskip("metaworld")
+    from jopat_rl.data.collect import collect_trajectory
+    from jopat_rl.envs.metaworld import MetaWorldEnv
+    from jopat_rl.experts import make_metaworld_expert
+
+    S, T = 96, 15
+    env = MetaWorldEnv("reach-v3", seed=0, image_size=S, layout=4, sim_state=True, terminate_on_success=False,
+                       max_steps=T)
+    gt = SimGroundTruthTracker.from_env(env)
+    try:
+        assert env.rotate_180 and gt.rotate_180
+        traj = collect_trajectory(env, make_metaworld_expert("reach-v3"), seed=0, frames_per_batch=T)
+        assert traj.batch_size[0] == T
+        sim = traj["sim"]
+        frames = [gt.observe_state(s) for s in sim["physics_state"].numpy()]
+        # the physics state is all rendering needs: replayed, it renders what the env has live (mid-episode)
+        td = env.step(env.reset().set("action", torch.tensor([0.5, -0.5, 0.3, 1.0])))["next"]
+        live, replayed = gt.observe(env.mj_data), gt.observe_state(td["sim", "physics_state"].numpy())
+        np.testing.assert_array_equal(live.body, replayed.body)
+        np.testing.assert_allclose(live.depth, replayed.depth, atol=1e-6)
+        # the tracker's camera is the env's camera model
+        K, E = sim["cam_intrinsics"].double().numpy(), sim["cam_extrinsics"].double().numpy()
+        cam = frames[0].camera
+        pts = np.random.default_rng(0).uniform([-0.5, 0.3, 0.0], [0.5, 1.0, 0.5], (20, 3))
+        np.testing.assert_allclose(cam.world_to_cv(pts), pts @ E[0, :3, :3].T + E[0, :3, 3], atol=1e-5)
+        np.testing.assert_allclose([[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1]], K[0], atol=1e-4)
+        # depth and segmentation are rotated like the RGB frame: the red Sawyer is where the body map has the robot
+        m = env.mj_model
+        robot = np.nonzero(m.body_rootid == m.body_rootid[m.body("hand").id])[0]
+        img = traj["pixels"][0].permute(1, 2, 0).numpy().astype(int)
+        red = (img[..., 0] > 100) & (img[..., 1] < 70) & (img[..., 2] < 70)
+        on_robot = np.isin(frames[0].body, robot)
+        assert red.sum() > 200 and on_robot[red].mean() > 0.9, on_robot[red].mean()
+        assert on_robot[::-1, ::-1][red].mean() < 0.5  # the unrotated map would not fit
+
+        # a point on the gripper, queried near where the env's camera projects its body at t=0
+        def project(t, p):
+            pc = E[t, :3, :3] @ p + E[t, :3, 3]
+            return (K[t] @ pc)[:2] / pc[2]
+
+        hand = m.body("right_hand").id  # the gripper's largest visible body
+        xpos, xquat = sim["body_xpos"].double().numpy(), sim["body_xquat"].double().numpy()
+        ys, xs = np.nonzero(frames[0].body == hand)
+        assert len(xs) >= 5
+        u0 = project(0, xpos[0, hand])
+        k = np.argmin(np.hypot(xs - u0[0], ys - u0[1]))
+        q = np.array([[xs[k], ys[k]]], np.float32)
+        assert np.hypot(*(q[0] - u0)) < 8
+        anchors = gt.anchor(frames[0], torch.from_numpy(q))
+        assert anchors.body.tolist() == [hand]
+        xy0, vis0 = gt.project(frames[0], anchors)  # not the copied query: lift + projection round trip
+        np.testing.assert_allclose(xy0, q, atol=1e-3)
+        assert vis0.all()
+        res = gt.track(frames, torch.from_numpy(q))
+        # reference from the env's own outputs: back-project with K, E and the depth, move with the body pose
+        z = frames[0].depth[int(q[0, 1]), int(q[0, 0])]
+        pc = z * np.linalg.solve(K[0], np.r_[q[0], 1.0])
+        p0 = np.linalg.solve(E[0, :3, :3], pc - E[0, :3, 3])
+
+        def rot(t):
+            R = np.empty(9)
+            mujoco.mju_quat2Mat(R, xquat[t, hand])
+            return R.reshape(3, 3)
+
+        local = rot(0).T @ (p0 - xpos[0, hand])
+        ref = np.stack([project(t, rot(t) @ local + xpos[t, hand]) for t in range(T)])
+        err = np.linalg.norm(res.tracks[:, 0].numpy() - ref, axis=-1)
+        assert err.max() < 0.1, err
+        assert np.linalg.norm(ref[-1] - ref[0]) > 3  # the hand moved: a constant track cannot pass
+        assert res.visibility[:, 0].float().mean() > 0.8
+    finally:
+        gt.close()
+        env.close()

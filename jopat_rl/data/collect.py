@@ -1,7 +1,15 @@
 """Scripted-expert demonstrations written to a LeRobot v3 dataset, resumably.
 
-:func:`collect_demos` runs ``policy`` on ``env_factory()`` through a TorchRL
-:class:`~torchrl.collectors.Collector` (one complete trajectory per attempt), and writes
+:func:`collect_trajectory` is the collection core: one complete trajectory of ``policy`` in
+``env`` after ``env.set_seed(seed)``, through a TorchRL :class:`~torchrl.collectors.Collector`
+(``trajs_per_batch=1``, ``traj_format="cat"``). A policy (sub)module with a ``set_seed(seed)``
+method, such as the noisy Meta-World expert (:func:`jopat_rl.experts.make_metaworld_expert`),
+is re-seeded with the same seed, so the trajectory is reproducible from ``seed``, noise included.
+It serves :func:`collect_demos` and the in-memory
+:class:`~jopat_rl.data.sources.MetaWorldExpertSource`.
+
+:func:`collect_demos` runs ``policy`` on ``env_factory()`` with :func:`collect_trajectory`
+(one complete trajectory per attempt), and writes
 each kept episode with ``LeRobotDataset.create`` / ``add_frame`` / ``save_episode`` /
 ``finalize``. Features are derived from the env's specs:
 
@@ -11,7 +19,8 @@ TensorDict key                          LeRobot feature
 ``"pixels"`` uint8 ``[3, H, W]``        ``observation.images.<camera_name>``
 ``"state"``                             ``observation.state``
 other float observations, e.g.          ``observation.<key with dots>``, e.g.
-``("sim", "body_xpos")``                ``observation.sim.body_xpos``
+``("sim", "body_xpos")``                ``observation.sim.body_xpos`` (float64 entries,
+                                        e.g. ``("sim", "physics_state")``, stay float64)
 ``"action"``                            ``action``
 ``("next", "reward"/"done"/"success")`` ``next.reward`` / ``next.done`` / ``next.success``
 (collection attempt seed)               ``episode_seed`` (int64)
@@ -49,18 +58,19 @@ from typing import Callable
 import numpy as np
 import torch
 from tensordict import TensorDictBase
+from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import Composite
 from torchrl.envs import EnvBase
 
 from jopat_rl.keys import ACTION, PIXELS, PIXELS_HISTORY, STATE, SUCCESS
 
-__all__ = ["collect_demos", "CollectSummary", "features_from_env", "SEED_FEATURE"]
+__all__ = ["collect_demos", "collect_trajectory", "CollectSummary", "features_from_env", "SEED_FEATURE"]
 
 SEED_FEATURE = "episode_seed"
 _SIDECAR = "meta/jopat_collect.json"
 _SKIP_OBS = {PIXELS_HISTORY, "is_init", "step_count", "done", "terminated", "truncated", SUCCESS}
-_NP_DTYPES = {torch.float32: "float32", torch.float64: "float32", torch.float16: "float32",
+_NP_DTYPES = {torch.float32: "float32", torch.float64: "float64", torch.float16: "float32",
               torch.int64: "int64", torch.int32: "int64", torch.bool: "bool"}
 
 
@@ -160,6 +170,32 @@ def _open_existing(repo_id: str, root: Path, features: dict):
     return ds, seeds
 
 
+def _seed_policy(policy, seed: int) -> None:
+    modules = policy.modules() if isinstance(policy, nn.Module) else [policy]
+    for m in modules:
+        fn = getattr(m, "set_seed", None)
+        if callable(fn):
+            fn(seed)
+
+
+def collect_trajectory(env: EnvBase, policy, seed: int, *, frames_per_batch: int = 100) -> TensorDictBase:
+    """One complete trajectory ``[T]`` of ``policy`` in the unbatched ``env`` (see the module docstring).
+
+    ``env.set_seed(seed)`` (and ``set_seed`` on the policy's modules that have one) comes first; the
+    collector then resets the env and steps it until the episode is done. ``traj["pixels"][t]`` is the
+    observation ``traj["action"][t]`` was taken at. The env is left open and unchanged (the collector
+    appends no transforms to it: policies that need some must come with an env that has them).
+    """
+    env.set_seed(seed)
+    _seed_policy(policy, seed)
+    collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=-1,
+                          trajs_per_batch=1, traj_format="cat", auto_register_policy_transforms=False)
+    try:
+        return next(iter(collector))
+    finally:
+        collector.shutdown(close_env=False)
+
+
 def collect_demos(
     env_factory: Callable[[], EnvBase],
     policy,
@@ -193,7 +229,8 @@ def collect_demos(
         seed: attempt ``k`` uses ``seed + k``.
         successful_only: drop episodes without any ``("next", "success")``.
         keep_sim_state: keep the env's ``"sim"`` entries (body poses, camera
-            intrinsics/extrinsics), i.e. make the env with ``sim_state=True``.
+            intrinsics/extrinsics, the physics state the ground-truth tracker replays),
+            i.e. make the env with ``sim_state=True``.
         max_attempts: stop after this many attempts in this call (default ``3 * missing + 10``).
         checkpoint_every: finalize (close the parquet writers) every this many saved episodes.
         use_videos: store frames as mp4 (compact; reading back needs FFmpeg shared
@@ -231,13 +268,7 @@ def collect_demos(
     try:
         while summary.total_episodes < num_episodes and summary.attempts < max_attempts:
             ep_seed = seed + next_attempt
-            env.set_seed(ep_seed)
-            collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=-1,
-                                  trajs_per_batch=1, traj_format="cat")
-            try:
-                traj = next(iter(collector))
-            finally:
-                collector.shutdown(close_env=False)
+            traj = collect_trajectory(env, policy, ep_seed, frames_per_batch=frames_per_batch)
             summary.attempts += 1
             next_attempt += 1
             success = bool(traj.get(("next", SUCCESS)).any())

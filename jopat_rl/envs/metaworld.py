@@ -14,7 +14,15 @@ An episode is ``terminated`` on success (unless ``terminate_on_success=False``) 
 Layouts are reproducible: the env builds ``metaworld.MT1(task, seed=seed)`` once and,
 at every reset, picks one of its 50 ``train_tasks`` with an RNG seeded by
 ``seed`` (re-seed it with :meth:`~torchrl.envs.EnvBase.set_seed`), or always the same
-one when ``layout=i`` is given; the choice goes through ``env.set_task``.
+one when ``layout=i`` is given (``env.layout = i`` changes it for the following resets);
+the choice goes through ``env.set_task``.
+
+Camera convention: the ``corner*`` cameras, which Meta-World renders upside-down, come out
+upright; ``("sim", "cam_extrinsics")`` and the simulator ground-truth tracker
+(:meth:`~jopat_rl.tracks.sim_ground_truth.SimGroundTruthTracker.from_env`) use the same
+rotated image, so frames, camera model and tracks agree. Every jopat-rl data path for
+Meta-World (:class:`~jopat_rl.data.sources.MetaWorldExpertSource`, :func:`~jopat_rl.data.collect.collect_demos`)
+records this env's frames, so a policy trained on them is evaluated in this env with its defaults.
 
 Example:
     >>> import os; os.environ.setdefault("MUJOCO_GL", "egl")
@@ -84,7 +92,10 @@ class MetaWorldEnv(EnvBase):
             ``body_xpos [nbody, 3]``, ``body_xquat [nbody, 4]`` (w, x, y, z), ``qpos``,
             ``qvel``, and the camera's ``cam_intrinsics [3, 3]`` (pixels) and
             ``cam_extrinsics [4, 4]`` (world-to-camera, OpenCV axes, consistent with the
-            rotated image), enough to project points into ``"pixels"``.
+            rotated image), enough to project points into ``"pixels"``; and
+            ``physics_state`` float64 (:func:`~jopat_rl.tracks.sim_ground_truth.get_physics_state`),
+            from which the ground-truth tracker re-renders depth and segmentation
+            (:meth:`~jopat_rl.tracks.sim_ground_truth.SimGroundTruthTracker.observe_state`).
         perturbations: OOD perturbations (:mod:`jopat_rl.envs.perturbations`), seeded with
             ``seed`` (re-seeded by ``set_seed``); model edits are compiled in at construction.
     """
@@ -125,11 +136,9 @@ class MetaWorldEnv(EnvBase):
         except (KeyError, ValueError) as err:
             raise ValueError(f"unknown Meta-World task {task!r}: {err}") from err
         self._tasks = list(self._benchmark.train_tasks)
-        if layout is not None and not 0 <= layout < len(self._tasks):
-            raise ValueError(f"layout must be in [0, {len(self._tasks)}), got {layout}")
-        self.layout = layout
+        self.layout = layout  # validated by the property
         self._env = self._benchmark.train_classes[task]()
-        self._env.set_task(self._tasks[0 if layout is None else layout])
+        self._env.set_task(self._tasks[0 if layout is None else self.layout])
         from jopat_rl.envs.perturbations import PerturbationSet
 
         self.perturbations = PerturbationSet(perturbations, seed)
@@ -151,6 +160,8 @@ class MetaWorldEnv(EnvBase):
             obs[PIXELS] = Bounded(0, 255, shape=(3, self.height, self.width), dtype=torch.uint8,
                                   device=self.device)
         if self.use_sim_state:
+            from jopat_rl.tracks.sim_ground_truth import physics_state_size
+
             m = self._env.model
             f32 = dict(dtype=torch.float32, device=self.device)
             obs[SIM_STATE] = Composite(
@@ -160,6 +171,7 @@ class MetaWorldEnv(EnvBase):
                 qvel=Unbounded(shape=(m.nv,), **f32),
                 cam_intrinsics=Unbounded(shape=(3, 3), **f32),
                 cam_extrinsics=Unbounded(shape=(4, 4), **f32),
+                physics_state=Unbounded(shape=(physics_state_size(m),), dtype=torch.float64, device=self.device),
                 device=self.device,
             )
         self.observation_spec = Composite(obs, device=self.device)
@@ -168,6 +180,28 @@ class MetaWorldEnv(EnvBase):
         flag = Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)
         self.done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(),
                                    device=self.device)
+
+    # ------------------------------------------------------------- properties
+    @property
+    def layout(self) -> int | None:
+        """The ``MT1.train_tasks`` index every reset uses (``None``: drawn by the seeded RNG)."""
+        return self._layout
+
+    @layout.setter
+    def layout(self, value: int | None) -> None:
+        if value is not None and not 0 <= int(value) < len(self._tasks):
+            raise ValueError(f"layout must be in [0, {len(self._tasks)}), got {value}")
+        self._layout = None if value is None else int(value)
+
+    @property
+    def num_layouts(self) -> int:
+        """How many layouts ``MT1(task, seed)`` has (50)."""
+        return len(self._tasks)
+
+    @property
+    def fps(self) -> float:
+        """Control rate: one env step is ``frame_skip`` physics steps of ``opt.timestep``."""
+        return float(1.0 / (self._env.model.opt.timestep * self._env.frame_skip))
 
     # -------------------------------------------------------------- rendering
     @property
@@ -191,6 +225,8 @@ class MetaWorldEnv(EnvBase):
         return np.ascontiguousarray(img)
 
     def _sim_state(self) -> TensorDict:
+        from jopat_rl.tracks.sim_ground_truth import get_physics_state
+
         m, d = self._env.model, self._env.data
         f = dict(dtype=torch.float32, device=self.device)
         return TensorDict(
@@ -200,6 +236,7 @@ class MetaWorldEnv(EnvBase):
             qvel=torch.as_tensor(d.qvel.copy(), **f),
             cam_intrinsics=torch.as_tensor(camera_intrinsics(m, self.camera, self.height, self.width), **f),
             cam_extrinsics=torch.as_tensor(camera_extrinsics(m, d, self.camera, self.rotate_180), **f),
+            physics_state=torch.as_tensor(get_physics_state(m, d), dtype=torch.float64, device=self.device),
             batch_size=[], device=self.device,
         )
 
@@ -216,7 +253,7 @@ class MetaWorldEnv(EnvBase):
 
     # ------------------------------------------------------------ EnvBase API
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        idx = self.layout if self.layout is not None else int(self._rng.integers(len(self._tasks)))
+        idx = self._layout if self._layout is not None else int(self._rng.integers(len(self._tasks)))
         self.current_layout = idx
         self._env.set_task(self._tasks[idx])
         self.perturbations.before_reset(self)

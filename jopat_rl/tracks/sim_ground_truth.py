@@ -19,6 +19,14 @@ used for projection is ``(x, -y, -z)`` of it. Intrinsics: ``f = (H / 2) / tan(fo
 axes, principal point ``((W - 1) / 2, (H - 1) / 2)`` in the integer pixel-centre convention of
 :mod:`jopat_rl.tracks.base`.
 
+Rotated images: with ``rotate_180=True`` the tracker works in the image rotated by 180 degrees
+(pixel ``(x, y)`` of the raw render is ``(W - 1 - x, H - 1 - y)``), as
+:class:`~jopat_rl.envs.metaworld.MetaWorldEnv` delivers its ``corner*`` frames upright: depth and
+segmentation are rotated like the RGB frame, and the camera's OpenCV frame is ``(-x, y, -z)`` of
+the MuJoCo one (the same convention as the env's ``("sim", "cam_extrinsics")``), so queries,
+tracks and visibility all live in the rotated image. :meth:`SimGroundTruthTracker.from_env`
+takes the model, camera, size and rotation from such an env.
+
 Example (a box in front of a fixed camera)::
 
     >>> import mujoco, torch
@@ -37,7 +45,7 @@ Example (a box in front of a fixed camera)::
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import mujoco
@@ -46,29 +54,53 @@ import torch
 
 from jopat_rl.tracks.base import PointTracker, TrackResult, check_queries, in_frame
 
-__all__ = ["PinholeCamera", "SimFrame", "Anchors", "SimGroundTruthTracker", "get_physics_state", "set_physics_state"]
+__all__ = ["PinholeCamera", "SimFrame", "Anchors", "SimGroundTruthTracker", "get_physics_state", "set_physics_state",
+           "physics_state_size", "PHYSICS_STATE_SPEC"]
 
 _BACKGROUND = -1  # segmentation shows no geom
 _OTHER = -2  # segmentation shows a non-geom object (site, flex, skin): never matched
 
 
+# time, qpos, qvel, act, plugin state and the mocap poses (Meta-World drives its hand by mocap)
+PHYSICS_STATE_SPEC = int(mujoco.mjtState.mjSTATE_FULLPHYSICS | mujoco.mjtState.mjSTATE_MOCAP_POS
+                         | mujoco.mjtState.mjSTATE_MOCAP_QUAT)
+
+
+def physics_state_size(model: mujoco.MjModel) -> int:
+    """Length of the :func:`get_physics_state` vector of ``model``."""
+    return int(mujoco.mj_stateSize(model, PHYSICS_STATE_SPEC))
+
+
 def get_physics_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
-    """Full physics state (qpos, qvel, act, mocap, ...) as a float64 vector (``mj_getState``)."""
-    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    state = np.empty(mujoco.mj_stateSize(model, spec), np.float64)
-    mujoco.mj_getState(model, data, state, spec)
+    """Physics state (time, qpos, qvel, act, mocap poses) as a float64 vector (``mj_getState``).
+
+    Model parameters are not part of it: replay it on the same model, in the same layout (Meta-World
+    moves fixed bodies and sites through the model at reset)."""
+    state = np.empty(physics_state_size(model), np.float64)
+    mujoco.mj_getState(model, data, state, PHYSICS_STATE_SPEC)
     return state
 
 
 def set_physics_state(model: mujoco.MjModel, data: mujoco.MjData, state: np.ndarray) -> None:
     """Inverse of :func:`get_physics_state`, followed by ``mj_forward`` so poses are current."""
-    mujoco.mj_setState(model, data, np.asarray(state, np.float64), mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    state = np.asarray(state, np.float64)
+    if state.shape != (physics_state_size(model),):
+        raise ValueError(f"physics state: expected shape [{physics_state_size(model)}] for this model, "
+                         f"got {list(state.shape)}")
+    mujoco.mj_setState(model, data, state, PHYSICS_STATE_SPEC)
     mujoco.mj_forward(model, data)
+
+
+_CV_AXES = np.array([1.0, -1.0, -1.0])  # OpenCV axes of a MuJoCo camera: (x, -y, -z)
+_CV_AXES_ROTATED = np.array([-1.0, 1.0, -1.0])  # ... of its image rotated by 180 degrees: (-x, y, -z)
 
 
 @dataclass
 class PinholeCamera:
-    """Pinhole model of a MuJoCo camera at one instant (OpenCV axes, pixel centres at integers)."""
+    """Pinhole model of a MuJoCo camera at one instant (OpenCV axes, pixel centres at integers).
+
+    ``axes`` maps MuJoCo camera coordinates to OpenCV ones: ``(1, -1, -1)`` for the image as
+    rendered, ``(-1, 1, -1)`` for the image rotated by 180 degrees."""
 
     fx: float
     fy: float
@@ -76,18 +108,21 @@ class PinholeCamera:
     cy: float
     pos: np.ndarray  # [3] world position
     rot: np.ndarray  # [3, 3] world-from-MuJoCo-camera rotation (columns: cam x, y, z in world)
+    axes: np.ndarray = field(default_factory=lambda: _CV_AXES.copy())
 
     @classmethod
-    def from_mujoco(cls, model, data, cam_id: int, width: int, height: int) -> "PinholeCamera":
+    def from_mujoco(cls, model, data, cam_id: int, width: int, height: int,
+                    rotate_180: bool = False) -> "PinholeCamera":
         if np.any(model.cam_sensorsize[cam_id] > 0):
             raise NotImplementedError(f"camera {cam_id}: sensorsize/focal intrinsics are not supported, only fovy")
         f = 0.5 * height / np.tan(np.deg2rad(model.cam_fovy[cam_id]) / 2)
         return cls(f, f, (width - 1) / 2, (height - 1) / 2,
-                   data.cam_xpos[cam_id].copy(), data.cam_xmat[cam_id].reshape(3, 3).copy())
+                   data.cam_xpos[cam_id].copy(), data.cam_xmat[cam_id].reshape(3, 3).copy(),
+                   (_CV_AXES_ROTATED if rotate_180 else _CV_AXES).copy())
 
     def world_to_cv(self, p: np.ndarray) -> np.ndarray:
         pc = (p - self.pos) @ self.rot  # R^T (p - pos), row vectors
-        return pc * np.array([1.0, -1.0, -1.0])
+        return pc * self.axes
 
     def project(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World points ``[N, 3]`` -> pixel ``[N, 2]`` and optical-axis depth ``[N]``."""
@@ -100,7 +135,7 @@ class PinholeCamera:
         """Pixel ``[N, 2]`` + depth ``[N]`` (metres along the optical axis) -> world ``[N, 3]``."""
         x = (xy[:, 0] - self.cx) * depth / self.fx
         y = (xy[:, 1] - self.cy) * depth / self.fy
-        pc = np.stack([x, -y, -depth], -1)
+        pc = np.stack([x, y, depth], -1) * self.axes  # axes are +-1: their own inverse
         return pc @ self.rot.T + self.pos
 
 
@@ -111,7 +146,7 @@ class SimFrame:
     xpos: np.ndarray  # [nbody, 3]
     xmat: np.ndarray  # [nbody, 3, 3]
     camera: PinholeCamera
-    depth: np.ndarray  # [H, W] float32 metres
+    depth: np.ndarray  # [H, W] float32 metres, in the tracker's image (rotated if it rotates)
     body: np.ndarray  # [H, W] int32 body id, -1 background, -2 other objects
 
 
@@ -131,6 +166,8 @@ class SimGroundTruthTracker(PointTracker):
         camera: camera name or id.
         width, height: image size, as rendered for the RGB frames.
         depth_tol, depth_rel_tol: depth-test tolerance ``depth_tol + depth_rel_tol * z`` (metres).
+        rotate_180: work in the image rotated by 180 degrees (queries, tracks, depth and
+            segmentation), for RGB frames delivered rotated (see the module docstring).
 
     :meth:`track` takes a sequence of :class:`SimFrame` (from :meth:`observe`) or of physics
     state vectors (from :func:`get_physics_state`) in place of RGB frames.
@@ -139,8 +176,10 @@ class SimGroundTruthTracker(PointTracker):
     name = "sim_gt"
 
     def __init__(self, model: mujoco.MjModel, camera: str | int, width: int, height: int,
-                 depth_tol: float = 0.01, depth_rel_tol: float = 0.02, data: mujoco.MjData | None = None):
+                 depth_tol: float = 0.01, depth_rel_tol: float = 0.02, data: mujoco.MjData | None = None,
+                 rotate_180: bool = False):
         self.model = model
+        self.rotate_180 = bool(rotate_180)
         self.cam_id = camera if isinstance(camera, int) else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
         if self.cam_id < 0 or self.cam_id >= model.ncam:
             raise ValueError(f"camera {camera!r} not found; model cameras: "
@@ -153,6 +192,12 @@ class SimGroundTruthTracker(PointTracker):
         self._renderer = mujoco.Renderer(model, height=self.height, width=self.width)
         self._data = data  # scratch MjData for state replay
         self._geom_body = np.asarray(model.geom_bodyid, np.int32)
+
+    @classmethod
+    def from_env(cls, env, **kwargs) -> "SimGroundTruthTracker":
+        """The tracker of an env's ``"pixels"``: ``env.mj_model``, ``env.camera``, ``env.width`` x
+        ``env.height`` and ``env.rotate_180``, as :class:`~jopat_rl.envs.metaworld.MetaWorldEnv` has them."""
+        return cls(env.mj_model, env.camera, env.width, env.height, rotate_180=env.rotate_180, **kwargs)
 
     def close(self) -> None:
         if self._renderer is not None:
@@ -173,8 +218,11 @@ class SimGroundTruthTracker(PointTracker):
         objid, objtype = seg[..., 0], seg[..., 1]
         is_geom = (objtype == int(mujoco.mjtObj.mjOBJ_GEOM)) & (objid >= 0)
         body = np.where(is_geom, self._geom_body[np.clip(objid, 0, None)], np.where(objid < 0, _BACKGROUND, _OTHER))
-        cam = PinholeCamera.from_mujoco(self.model, data, self.cam_id, self.width, self.height)
-        return SimFrame(data.xpos.copy(), data.xmat.reshape(-1, 3, 3).copy(), cam, depth, body.astype(np.int32))
+        body = body.astype(np.int32)
+        if self.rotate_180:  # the same 180-degree rotation as the RGB frames
+            depth, body = np.ascontiguousarray(depth[::-1, ::-1]), np.ascontiguousarray(body[::-1, ::-1])
+        cam = PinholeCamera.from_mujoco(self.model, data, self.cam_id, self.width, self.height, self.rotate_180)
+        return SimFrame(data.xpos.copy(), data.xmat.reshape(-1, 3, 3).copy(), cam, depth, body)
 
     def observe_state(self, state: np.ndarray) -> SimFrame:
         """Set a physics state on the scratch ``MjData``, ``mj_forward``, and :meth:`observe`."""
