@@ -3,8 +3,9 @@
 The run is a real online loop in one process:
 
 * **collection**: every ``--collect-every`` training steps a new scripted-expert Meta-World
-  episode is rolled out and rendered (:class:`~jopat_rl.data.sources.MetaWorldRolloutSource`,
-  64x64, action noise), tracked with the simulator's ground truth
+  episode is collected through ``MetaWorldEnv`` and a torchrl ``Collector``
+  (:class:`~jopat_rl.data.sources.MetaWorldExpertSource`, 64x64, action noise), tracked with
+  the simulator's ground truth
   (:func:`~jopat_rl.data.windows.compute_window_tracks`) and cut into window samples that go
   into a torchrl ``TensorDictReplayBuffer`` over ``LazyMemmapStorage`` (``--capacity`` windows,
   round-robin overwrite, so the buffer is bounded as in any long run);
@@ -37,7 +38,7 @@ import torch
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
 from jopat_rl import JOPATConfig
-from jopat_rl.data.sources import MetaWorldRolloutSource
+from jopat_rl.data.sources import MetaWorldExpertSource
 from jopat_rl.data.windows import WindowSpec, build_window_samples, compute_window_tracks
 from jopat_rl.tracks.grid import query_grid
 from jopat_rl.training import TrainConfig, train
@@ -57,9 +58,9 @@ def long_run(steps: int, run_dir: str | Path, *, batch_size: int = 4, collect_ev
     """
     run_dir = Path(run_dir)
     cfg = JOPATConfig.tiny()
-    spec = WindowSpec()
-    source = MetaWorldRolloutSource(task, num_episodes=10**9, steps=episode_steps, camera="corner",
-                                    size=(cfg.image_size, cfg.image_size), seed=seed, noise=0.1)
+    spec = WindowSpec.from_config(cfg)
+    source = MetaWorldExpertSource(task, num_episodes=10**9, steps=episode_steps, camera="corner",
+                                   size=(cfg.image_size, cfg.image_size), seed=seed, noise=0.1)
     queries = query_grid(cfg.image_size, cfg.image_size, cfg.track_grid[0])
     rb = TensorDictReplayBuffer(storage=LazyMemmapStorage(capacity, scratch_dir=run_dir / "buffer"),
                                 batch_size=batch_size)
@@ -71,7 +72,7 @@ def long_run(steps: int, run_dir: str | Path, *, batch_size: int = 4, collect_ev
         ep = source.load(counters["episodes"])
         tracks = compute_window_tracks(ep.track_frames, source.default_tracker(), queries, spec,
                                        episode=ep.episode_id)
-        rb.extend(build_window_samples(ep.data, tracks, spec, action_dim=cfg.action_dim, frames="pixels",
+        rb.extend(build_window_samples(ep.data, tracks, spec, action_dim=ep.data["action"].shape[-1], frames="pixels",
                                        episode_id=ep.episode_id))
         counters["episodes"] += 1
         counters["env_steps"] += episode_steps
@@ -98,7 +99,10 @@ def long_run(steps: int, run_dir: str | Path, *, batch_size: int = 4, collect_ev
     tc = TrainConfig(steps=steps, lr=3e-4, warmup_steps=50, ckpt_every=ckpt_every, log_every=50, seed=seed,
                      resume=False)
     t0 = time.perf_counter()
-    train(model, sample_batch, tc, run_dir / "train", name="long_run", progress=progress)
+    try:
+        train(model, sample_batch, tc, run_dir / "train", name="long_run", progress=progress)
+    finally:
+        source.close()
     counters["seconds"] = round(time.perf_counter() - t0, 1)
     counters["buffer_windows"] = len(rb)
     return trace, counters

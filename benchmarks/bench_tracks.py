@@ -19,11 +19,11 @@ import torch
 
 
 def bench_trackers(size=224, frames=19, reps=5):
-    from jopat_rl.data.sources import MetaWorldRolloutSource
+    from jopat_rl.data.sources import MetaWorldExpertSource
     from jopat_rl.tracks.grid import query_grid
     from jopat_rl.tracks.lucas_kanade import LucasKanadeTracker
 
-    src = MetaWorldRolloutSource("reach-v3", num_episodes=1, steps=frames, size=(size, size))
+    src = MetaWorldExpertSource("reach-v3", num_episodes=1, steps=frames, size=(size, size))
     t0 = time.perf_counter()
     ep = src.load(0)
     t_roll = (time.perf_counter() - t0) / frames
@@ -42,13 +42,14 @@ def bench_trackers(size=224, frames=19, reps=5):
         gt.track(ep.track_frames, q)
     dt = (time.perf_counter() - t0) / reps
     rows.append(("sim_gt (projection, frames observed)", dt, len(q) / dt))
-    d = src.env.unwrapped.data
+    d = src.env.mj_data
     t0 = time.perf_counter()
     for _ in range(frames):
         gt.observe(d)
     t_obs = (time.perf_counter() - t0)
     rows.append(("sim_gt (incl. depth+seg render of 19 frames)", dt + t_obs, len(q) / (dt + t_obs)))
-    print(f"# {len(q)} points, {frames} frames, {size}x{size}; Meta-World rollout+RGB {1000 * t_roll:.1f} ms/step")
+    print(f"# {len(q)} points, {frames} frames, {size}x{size}; Meta-World collection (env + Collector, RGB, "
+          f"depth+seg replay) {1000 * t_roll:.1f} ms/step")
     print(f"{'tracker':48s} {'s/window':>10s} {'tracks/s':>12s}")
     for name, dt, tps in rows:
         print(f"{name:48s} {dt:10.4f} {tps:12.0f}")
@@ -86,7 +87,7 @@ def bench_buffer(size=224, batch=32, iters=50, ratio=0.5):
 
 
 def tapvid(tasks=("reach-v3", "push-v3", "pick-place-v3"), episodes=2, steps=60, size=224, stride=10, camera="corner"):
-    from jopat_rl.data.sources import MetaWorldRolloutSource
+    from jopat_rl.data.sources import MetaWorldExpertSource
     from jopat_rl.tracks.grid import query_grid
     from jopat_rl.tracks.lucas_kanade import LucasKanadeTracker
     from jopat_rl.tracks.metrics import tapvid_metrics
@@ -95,7 +96,7 @@ def tapvid(tasks=("reach-v3", "push-v3", "pick-place-v3"), episodes=2, steps=60,
     q = query_grid(size, size)
     P, PV, G, GV = [], [], [], []
     for task in tasks:
-        src = MetaWorldRolloutSource(task, num_episodes=episodes, steps=steps, camera=camera, size=(size, size))
+        src = MetaWorldExpertSource(task, num_episodes=episodes, steps=steps, camera=camera, size=(size, size))
         gt = src.default_tracker()
         for e in range(episodes):
             ep = src.load(e)
@@ -103,7 +104,7 @@ def tapvid(tasks=("reach-v3", "push-v3", "pick-place-v3"), episodes=2, steps=60,
                 g = gt.track(ep.track_frames[t:t + 20], q)
                 p = lk.track(ep.data["pixels"][t:t + 20], q)
                 P.append(p.tracks[1:]), PV.append(p.visibility[1:]), G.append(g.tracks[1:]), GV.append(g.visibility[1:])
-        gt.close()
+        src.close()
     m = tapvid_metrics(torch.stack(P), torch.stack(PV), torch.stack(G), torch.stack(GV))
     print(f"# LK vs simulator GT: tasks={','.join(tasks)} episodes={episodes} steps={steps} camera={camera} "
           f"{size}x{size}, {len(P)} windows of 19 steps x 625 points (native px)")

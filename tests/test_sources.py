@@ -10,7 +10,7 @@ import torch
 
 from jopat_rl import keys as K
 from jopat_rl.data.buffers import FrameStore, mixed_buffer, samples_from_source, window_buffer
-from jopat_rl.data.sources import LeRobotSource, MetaWorldRolloutSource, VideoFolderSource
+from jopat_rl.data.sources import LeRobotSource, MetaWorldExpertSource, VideoFolderSource
 from jopat_rl.data.video import decode_video
 from jopat_rl.data.track_cache import TrackCache, extract_tracks
 
@@ -147,9 +147,9 @@ def test_lerobot_round_trip(tmp_path):
     _loss_step(b)
 
 
-def test_metaworld_rollout_round_trip_with_gt_tracks(tmp_path):
+def test_metaworld_expert_round_trip_with_gt_tracks(tmp_path):
     pytest.importorskip("metaworld")
-    src = MetaWorldRolloutSource("reach-v3", num_episodes=2, steps=22, camera="corner", size=(64, 64))
+    src = MetaWorldExpertSource("reach-v3", num_episodes=2, steps=22, camera="corner", size=(64, 64))
     cache = TrackCache(tmp_path / "cache")
     stats = extract_tracks(src, cache.root, grid_size=GRID, progress=False)
     assert stats["computed"] == 2
@@ -164,4 +164,34 @@ def test_metaworld_rollout_round_trip_with_gt_tracks(tmp_path):
     check_batch(b, 8, 64, 64)
     free = b[K.IS_ACTION_FREE]
     assert not b[K.ACTION_MASK][free].any() and b[K.ACTION_MASK][~free][:, 0].all()
+    src.close()
     _loss_step(b)
+
+
+def test_metaworld_expert_source_frames_are_the_env_frames():
+    """Episode i is MetaWorldEnv (defaults) at layout i % 50 after set_seed(seed + i), through a Collector:
+    reproducible (noise included), and its frames are the ones the env renders for those actions."""
+    pytest.importorskip("metaworld")
+    from jopat_rl.envs.metaworld import MetaWorldEnv
+
+    src = MetaWorldExpertSource("push-v3", num_episodes=3, steps=12, size=(48, 40), seed=5, noise=0.2)
+    ep = src.load(2)
+    assert ep.data[K.PIXELS].shape == (12, 3, 40, 48) and ep.data[K.ACTION].shape == (12, 4)
+    assert len(ep.track_frames) == 12 and ep.track_frames[0].depth.shape == (40, 48) and ep.fps == 80.0
+    again = src.load(2)
+    assert torch.equal(again.data[K.PIXELS], ep.data[K.PIXELS]) and torch.equal(again.data[K.ACTION], ep.data[K.ACTION])
+    quiet_src = MetaWorldExpertSource("push-v3", num_episodes=3, steps=12, size=(48, 40), seed=5)
+    quiet = quiet_src.load(2)
+    quiet_src.close()
+    assert torch.equal(quiet.data[K.PIXELS][0], ep.data[K.PIXELS][0])  # same layout and reset
+    assert (quiet.data[K.ACTION] - ep.data[K.ACTION]).abs().max() > 0.05  # the noise is there
+    env = MetaWorldEnv("push-v3", seed=5, image_size=(40, 48), layout=2)  # defaults: corner camera upright
+    try:
+        actions = iter(ep.data[K.ACTION])
+        env.set_seed(5 + 2)
+        td = env.rollout(12, lambda td: td.set(K.ACTION, next(actions)))
+        assert td.batch_size[0] == 12
+        assert torch.equal(td[K.PIXELS], ep.data[K.PIXELS])  # pixels[t] = observation before action[t]
+    finally:
+        env.close()
+        src.close()

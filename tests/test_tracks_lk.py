@@ -94,14 +94,15 @@ def test_tapvid_metrics_hand_computed():
 
 def test_lk_vs_gt_on_metaworld_frames():
     pytest.importorskip("metaworld")
-    from jopat_rl.data.sources import MetaWorldRolloutSource
+    from jopat_rl.data.sources import MetaWorldExpertSource
 
-    src = MetaWorldRolloutSource("reach-v3", num_episodes=1, steps=20, camera="corner", size=(128, 128))
+    src = MetaWorldExpertSource("reach-v3", num_episodes=1, steps=20, camera="corner", size=(128, 128))
     ep = src.load(0)
     gt = src.default_tracker()
     q = query_grid(128, 128)
     g = gt.track(ep.track_frames, q)
     lk = LucasKanadeTracker().track(ep.data["pixels"], q)
+    src.close()
     m = tapvid_metrics(lk.tracks[1:], lk.visibility[1:], g.tracks[1:], g.visibility[1:])
     assert m["average_position_accuracy"] > 0.6, m
     assert m["occlusion_accuracy"] > 0.6, m

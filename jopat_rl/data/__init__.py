@@ -1,7 +1,7 @@
 """Training data: windows, replay buffers, sources and synthetic batches."""
 
 from jopat_rl.data.buffers import FrameStore, mixed_buffer, window_buffer
-from jopat_rl.data.sources import LeRobotSource, MetaWorldRolloutSource, VideoFolderSource
+from jopat_rl.data.sources import LeRobotSource, MetaWorldExpertSource, VideoFolderSource
 from jopat_rl.data.synthetic import make_synthetic_batch
 from jopat_rl.data.track_cache import TrackCache, extract_tracks, merge_caches
 from jopat_rl.data.windows import WindowSpec, build_window_samples, window_indices
@@ -11,7 +11,7 @@ __all__ = [
     "mixed_buffer",
     "window_buffer",
     "LeRobotSource",
-    "MetaWorldRolloutSource",
+    "MetaWorldExpertSource",
     "VideoFolderSource",
     "make_synthetic_batch",
     "TrackCache",

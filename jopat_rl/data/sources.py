@@ -1,4 +1,4 @@
-"""Episode sources for the JOPAT data pipeline: LeRobot v3 datasets, video folders, simulator rollouts.
+"""Episode sources for the JOPAT data pipeline: LeRobot v3 datasets, video folders, Meta-World experts.
 
 Every source is a sequence of episodes addressed by an integer ``episode_id`` (stable across
 runs, used for sharding and cache names):
@@ -8,7 +8,7 @@ runs, used for sharding and cache names):
   ``pixels`` uint8 ``[T, 3, H, W]`` and, for demonstrations, ``action`` float ``[T, A]``;
   ``track_frames`` = what the source's tracker consumes (pixels, or ``SimFrame`` s);
 * ``source.default_tracker()`` -> the tracker tracks should come from (LK for ordinary video,
-  simulator ground truth for rollouts).
+  simulator ground truth for :class:`MetaWorldExpertSource`, in the frames' own upright image).
 
 :class:`LeRobotSource` reads metadata and actions with ``LeRobotDataset(repo_id, root=...)`` and
 decodes the episode's slice of the v3 video file with :func:`jopat_rl.data.video.decode_video`,
@@ -43,7 +43,7 @@ from jopat_rl import keys as K
 from jopat_rl.data.episode import DataError, Episode, validate_episode
 from jopat_rl.data.video import CorruptVideoError, decode_video, resize_frames
 
-__all__ = ["VideoFolderSource", "LeRobotSource", "MetaWorldRolloutSource", "EpisodeListSource"]
+__all__ = ["VideoFolderSource", "LeRobotSource", "MetaWorldExpertSource", "EpisodeListSource"]
 
 
 class VideoFolderSource:
@@ -225,26 +225,44 @@ class EpisodeListSource:
         return LucasKanadeTracker()
 
 
-class MetaWorldRolloutSource:
-    """Scripted-expert Meta-World rollouts with simulator ground-truth tracks.
+class MetaWorldExpertSource:
+    """Scripted-expert Meta-World episodes, collected through :class:`~jopat_rl.envs.metaworld.MetaWorldEnv`
+    and a torchrl ``Collector``, with simulator ground-truth tracks in the same (upright) image.
 
-    Built on ``metaworld`` directly (not on an env wrapper): episode ``i`` uses
-    ``MT1(task, seed).train_tasks[i % 50]``, runs the scripted policy (plus Gaussian action noise
-    ``noise`` seeded by ``i``) for ``steps`` steps, renders RGB with ``mujoco.Renderer`` (shadows,
-    reflections and MSAA off) and records a :class:`~jopat_rl.tracks.sim_ground_truth.SimFrame` per
-    step. ``pixels[t]`` is the observation before ``action[t]``.
+    Episode ``i`` is reproducible: layout ``MT1(task, seed).train_tasks[i % 50]`` (the env's
+    ``layout``), ``env.set_seed(seed + i)``, and :func:`~jopat_rl.experts.make_metaworld_expert`
+    with Gaussian action noise ``noise`` re-seeded with ``seed + i``; one trajectory of exactly
+    ``steps`` steps (no termination on success) comes from
+    :func:`~jopat_rl.data.collect.collect_trajectory`. ``pixels[t]`` is the env's ``"pixels"`` (its
+    defaults: ``corner*`` cameras upright) before ``action[t]``. ``track_frames`` are the
+    :class:`~jopat_rl.tracks.sim_ground_truth.SimFrame` s the tracker renders from the env's
+    per-step ``("sim", "physics_state")`` right after the rollout (Meta-World keeps per-layout
+    body and site positions in the model, so replaying later, after another reset, would not do);
+    ``info["success"]``: the expert succeeded at some step.
+
+    Example::
+
+        >>> import os; os.environ.setdefault("MUJOCO_GL", "egl")
+        'egl'
+        >>> src = MetaWorldExpertSource("reach-v3", num_episodes=1, steps=5, size=(32, 32))
+        >>> ep = src.load(0)
+        >>> tuple(ep.data["pixels"].shape), tuple(ep.data["action"].shape), len(ep.track_frames)
+        ((5, 3, 32, 32), (5, 4), 5)
+        >>> src.close()
     """
 
     def __init__(self, task: str = "reach-v3", num_episodes: int = 2, steps: int = 40, camera: str = "corner",
                  size: tuple[int, int] = (224, 224), seed: int = 0, noise: float = 0.0):
-        import metaworld
+        from jopat_rl.envs.metaworld import MetaWorldEnv
+        from jopat_rl.experts import make_metaworld_expert
 
         self.task, self.num_episodes, self.steps, self.camera = task, num_episodes, steps, camera
-        self.size, self.seed, self.noise = size, seed, noise
-        self.benchmark = metaworld.MT1(task, seed=seed)
-        self.env = self.benchmark.train_classes[task]()
+        self.size, self.seed, self.noise = tuple(size), seed, noise
+        w, h = self.size
+        self.env = MetaWorldEnv(task, seed=seed, camera=camera, image_size=(h, w), max_steps=steps, layout=0,
+                                terminate_on_success=False, sim_state=True)
+        self.policy = make_metaworld_expert(task, noise=noise)
         self._gt = None
-        self._rgb = None
 
     def episode_ids(self) -> list[int]:
         return list(range(self.num_episodes))
@@ -256,38 +274,29 @@ class MetaWorldRolloutSource:
         from jopat_rl.tracks.sim_ground_truth import SimGroundTruthTracker
 
         if self._gt is None:
-            w, h = self.size
-            self._gt = SimGroundTruthTracker(self.env.unwrapped.model, self.camera, w, h)
+            self._gt = SimGroundTruthTracker.from_env(self.env)
         return self._gt
 
-    def load(self, episode_id: int) -> Episode:
-        import mujoco
-        from metaworld.policies import ENV_POLICY_MAP
+    def rollout(self, episode_id: int) -> TensorDict:
+        """The collector's trajectory ``[steps]`` of episode ``episode_id`` (all env keys)."""
+        from jopat_rl.data.collect import collect_trajectory
 
-        env = self.env
-        env.set_task(self.benchmark.train_tasks[episode_id % len(self.benchmark.train_tasks)])
-        obs, _ = env.reset(seed=self.seed + episode_id)
-        m, d = env.unwrapped.model, env.unwrapped.data
+        self.env.layout = episode_id % self.env.num_layouts
+        return collect_trajectory(self.env, self.policy, self.seed + episode_id, frames_per_batch=self.steps)
+
+    def load(self, episode_id: int) -> Episode:
+        traj = self.rollout(episode_id)
         gt = self.default_tracker()
-        if self._rgb is None:
-            w, h = self.size
-            m.vis.quality.offsamples = 0
-            self._rgb = mujoco.Renderer(m, h, w)
-            self._rgb.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-            self._rgb.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-        policy = ENV_POLICY_MAP[self.task]()
-        rng = np.random.default_rng(self.seed * 100003 + episode_id)
-        pixels, actions, sim = [], [], []
-        success = False
-        for _ in range(self.steps):
-            self._rgb.update_scene(d, camera=gt.cam_id)
-            pixels.append(self._rgb.render().copy())
-            sim.append(gt.observe(d))
-            a = np.clip(policy.get_action(obs) + self.noise * rng.standard_normal(4), -1, 1).astype(np.float32)
-            actions.append(a)
-            obs, _, _, _, info = env.step(a)
-            success = success or bool(info.get("success", 0))
-        px = torch.from_numpy(np.stack(pixels)).permute(0, 3, 1, 2).contiguous()
-        data = TensorDict({K.PIXELS: px, K.ACTION: torch.from_numpy(np.stack(actions))}, [self.steps])
-        return Episode(episode_id, data, float(1 / (m.opt.timestep * env.unwrapped.frame_skip)),
-                       f"{self.task}_{episode_id}", track_frames=sim, info={"success": success})
+        # replay now: the model holds this layout's body/site positions (the collector's closing
+        # reset keeps them, as env.layout is fixed); depth and segmentation come out rotated like "pixels"
+        frames = [gt.observe_state(x) for x in traj.get(("sim", "physics_state")).numpy()]
+        data = TensorDict({K.PIXELS: traj.get(K.PIXELS), K.ACTION: traj.get(K.ACTION)}, [traj.shape[0]])
+        success = bool(traj.get(("next", K.SUCCESS)).any())
+        return Episode(episode_id, data, self.env.fps, f"{self.task}_{episode_id}", track_frames=frames,
+                       info={"success": success})
+
+    def close(self) -> None:
+        if self._gt is not None:
+            self._gt.close()
+            self._gt = None
+        self.env.close(raise_if_closed=False)

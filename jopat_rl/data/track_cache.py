@@ -229,10 +229,10 @@ def _make_source(spec: str, size: int | None, fps: float | None):
         repo, _, root = rest.partition("@")
         return LeRobotSource(repo, root, size=wh)
     if kind == "metaworld":
-        from jopat_rl.data.sources import MetaWorldRolloutSource
+        from jopat_rl.data.sources import MetaWorldExpertSource
 
         task, n, steps = (rest.split(":") + ["2", "40"])[:3]
-        return MetaWorldRolloutSource(task, int(n), int(steps), size=wh or (224, 224))
+        return MetaWorldExpertSource(task, int(n), int(steps), size=wh or (224, 224))
     raise ValueError(f"--source: expected video_folder:DIR, lerobot:REPO@ROOT or metaworld:TASK[:N[:STEPS]], got {spec!r}")
 
 

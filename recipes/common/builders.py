@@ -1,18 +1,19 @@
 """``make_*`` builders shared by the recipes (``recipes/*/utils.py`` call these).
 
-Meta-World data without any download: scripted-expert rollouts rendered at the model's
-resolution (:class:`~jopat_rl.data.sources.MetaWorldRolloutSource`), simulator ground-truth
-point tracks cached on disk (:func:`~jopat_rl.data.track_cache.extract_tracks`), and torchrl replay
-buffers over a shared :class:`~jopat_rl.data.buffers.FrameStore`:
+Meta-World data without any download: scripted-expert episodes collected through
+:class:`~jopat_rl.envs.metaworld.MetaWorldEnv` and a torchrl ``Collector``
+(:class:`~jopat_rl.data.sources.MetaWorldExpertSource`, at the model's resolution), simulator
+ground-truth point tracks cached on disk (:func:`~jopat_rl.data.track_cache.extract_tracks`), and
+torchrl replay buffers over a shared :class:`~jopat_rl.data.buffers.FrameStore`:
 
 * demonstrations of the target task (actions kept);
 * action-free videos of *other* tasks (``action_free=True``: actions dropped, so the samples
   carry ``is_action_free=True`` and the loss masks the action branch).
 
-Camera convention: the rollout source renders MuJoCo's raw camera image and its ground-truth
-tracks are in that image. The ``corner*`` cameras come out upside-down; the evaluation envs are
-therefore built with ``rotate_180=False`` so that the policy sees exactly the training frames.
-Report images and videos are rotated back for display only.
+Camera convention: one for training, evaluation and reports. The training frames are
+``MetaWorldEnv``'s own frames (its defaults: ``corner*`` cameras upright) and their ground-truth
+tracks live in that image; :func:`make_eval_env_factory` builds the same env with the same
+defaults, so a policy sees at evaluation the frames it was trained on.
 """
 
 from __future__ import annotations
@@ -23,13 +24,16 @@ import time
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import torch
 from tensordict import TensorDict
 
 from jopat_rl import JOPATConfig
 from jopat_rl import keys as K
+
+if TYPE_CHECKING:
+    from jopat_rl.data.windows import WindowSpec
 
 __all__ = ["MemoSource", "MetaWorldData", "make_metaworld_source", "make_metaworld_data", "make_model",
            "make_eval_env_factory", "make_policy", "make_synthetic_sampler", "evaluate_baselines",
@@ -68,13 +72,24 @@ class MemoSource:
     def episodes(self):
         return self._episodes
 
+    def action_dim(self) -> int:
+        """The action size of the collected data (``data["action"].shape[-1]`` of the first episode)."""
+        return int(self.load(self.episode_ids()[0]).data[K.ACTION].shape[-1])
+
+    def close(self) -> None:
+        """Release the wrapped source's simulator and renderers; the kept episodes stay readable."""
+        close = getattr(self.source, "close", None)
+        if callable(close):
+            close()
+
 
 def make_metaworld_source(task: str, num_episodes: int, steps: int, camera: str, image_size: int, seed: int,
                           noise: float = 0.0) -> MemoSource:
-    from jopat_rl.data.sources import MetaWorldRolloutSource
+    """Scripted-expert episodes of ``MetaWorldEnv`` (its default, upright camera convention), memoised."""
+    from jopat_rl.data.sources import MetaWorldExpertSource
 
-    return MemoSource(MetaWorldRolloutSource(task, num_episodes, steps, camera=camera, size=(image_size, image_size),
-                                             seed=seed, noise=noise))
+    return MemoSource(MetaWorldExpertSource(task, num_episodes, steps, camera=camera, size=(image_size, image_size),
+                                            seed=seed, noise=noise))
 
 
 @dataclass
@@ -103,22 +118,27 @@ class MetaWorldData:
         return rb.sample
 
 
+# v2: tracks in MetaWorldEnv's (upright) image; v1 caches hold tracks in the raw, upside-down corner image
+_CACHE_VERSION = "v2"
+
+
 def _cache_dir(root: Path, task: str, n: int, steps: int, camera: str, size: int, grid: int, seed: int,
-               noise: float) -> Path:
-    return root / f"{task}_n{n}_T{steps}_{camera}_{size}px_g{grid}_seed{seed}_noise{noise:g}"
+               noise: float, spec: WindowSpec) -> Path:
+    return root / (f"{task}_n{n}_T{steps}_{camera}_{size}px_g{grid}_Hp{spec.track_horizon}_seed{seed}"
+                   f"_noise{noise:g}_{_CACHE_VERSION}")
 
 
 def make_metaworld_data(*, task: str | None, num_demos: int, video_tasks: Sequence[str], videos_per_task: int,
                         steps: int, camera: str, image_size: int, grid_size: int, work_dir: str | os.PathLike,
-                        batch_size: int, seed: int = 0, noise: float = 0.0, progress: bool = True) -> MetaWorldData:
-    """Roll out, track (ground truth) and buffer demonstrations of ``task`` and action-free videos
-    of ``video_tasks``. Track caches under ``work_dir/tracks`` are reused by later runs."""
+                        batch_size: int, spec: WindowSpec, seed: int = 0, noise: float = 0.0,
+                        progress: bool = True) -> MetaWorldData:
+    """Collect, track (ground truth) and buffer demonstrations of ``task`` and action-free videos
+    of ``video_tasks``, cut into the windows of ``spec`` (``WindowSpec.from_config(model_cfg)``).
+    Track caches under ``work_dir/tracks`` are reused by later runs."""
     from jopat_rl.data.buffers import FrameStore, samples_from_source, window_buffer
-    from jopat_rl.data.windows import WindowSpec
     from jopat_rl.data.track_cache import TrackCache, extract_tracks
 
     work_dir = Path(work_dir)
-    spec = WindowSpec()
     groups = []
     if task and num_demos > 0:
         groups.append(("demo", task, num_demos, False))
@@ -134,9 +154,11 @@ def make_metaworld_data(*, task: str | None, num_demos: int, video_tasks: Sequen
     for kind, t, n, action_free in groups:
         t0 = time.perf_counter()
         src = make_metaworld_source(t, n, steps, camera, image_size, seed, noise)
-        cache = _cache_dir(work_dir / "tracks", t, n, steps, camera, image_size, grid_size, seed, noise)
+        cache = _cache_dir(work_dir / "tracks", t, n, steps, camera, image_size, grid_size, seed, noise, spec)
         stats = extract_tracks(src, cache, spec=spec, grid_size=grid_size, progress=progress)
-        samples = samples_from_source(src, TrackCache(cache), store, spec, action_dim=4, action_free=action_free)
+        samples = samples_from_source(src, TrackCache(cache), store, spec, action_dim=src.action_dim(),
+                                      action_free=action_free)
+        src.close()
         parts[kind].append(samples)
         eps = src.episodes
         ok = sum(bool(e.info.get("success")) for e in eps.values())
@@ -183,8 +205,8 @@ def make_model(model_cfg: JOPATConfig, init_from: str | os.PathLike | None = Non
 
 
 def make_eval_env_factory(model_cfg: JOPATConfig, camera: str, max_steps: int, pixels: bool = True):
-    """``factory(task=..., seed=...)`` for :func:`~jopat_rl.evaluation.evaluate`: the Meta-World env
-    at the model's resolution, unrotated (as the training frames), with the policy transforms."""
+    """``factory(task=..., seed=...)`` for :func:`~jopat_rl.evaluation.evaluate`: ``MetaWorldEnv`` with its
+    defaults (the training frames' camera convention) at the model's resolution, with the policy transforms."""
     from torchrl.envs import TransformedEnv
 
     from jopat_rl.envs.metaworld import MetaWorldEnv
@@ -193,8 +215,7 @@ def make_eval_env_factory(model_cfg: JOPATConfig, camera: str, max_steps: int, p
     def factory(task: str, seed: int):
         if not pixels:
             return MetaWorldEnv(task, seed=seed, max_steps=max_steps, pixels=False)
-        env = MetaWorldEnv(task, seed=seed, camera=camera, image_size=model_cfg.image_size, max_steps=max_steps,
-                           rotate_180=False)
+        env = MetaWorldEnv(task, seed=seed, camera=camera, image_size=model_cfg.image_size, max_steps=max_steps)
         return TransformedEnv(env, make_policy_transforms(model_cfg))
 
     return factory
@@ -222,16 +243,18 @@ def evaluate_baselines(task: str, seeds: Sequence[int], episodes: int, max_steps
 
 
 def held_out_window(task: str, camera: str, image_size: int, grid_size: int, steps: int, seed: int,
-                    work_dir: str | os.PathLike, anchor: int = 10) -> TensorDict:
-    """One window (with ground-truth tracks and visibility) of a held-out-seed expert episode."""
-    from jopat_rl.data.windows import WindowSpec, build_window_samples
+                    work_dir: str | os.PathLike, anchor: int = 10, *, spec: WindowSpec) -> TensorDict:
+    """One window of ``spec`` (with ground-truth tracks and visibility) of a held-out-seed expert episode."""
+    from jopat_rl.data.windows import build_window_samples
     from jopat_rl.data.track_cache import TrackCache, extract_tracks
 
     src = make_metaworld_source(task, 1, steps, camera, image_size, seed)
-    cache = _cache_dir(Path(work_dir) / "tracks", task, 1, steps, camera, image_size, grid_size, seed, 0.0)
-    extract_tracks(src, cache, spec=WindowSpec(), grid_size=grid_size, progress=False)
+    cache = _cache_dir(Path(work_dir) / "tracks", task, 1, steps, camera, image_size, grid_size, seed, 0.0, spec)
+    extract_tracks(src, cache, spec=spec, grid_size=grid_size, progress=False)
     ep = src.load(0)
-    samples = build_window_samples(ep.data, TrackCache(cache).read(0)["windows"], WindowSpec(), action_dim=4)
+    src.close()
+    samples = build_window_samples(ep.data, TrackCache(cache).read(0)["windows"], spec,
+                                   action_dim=ep.data[K.ACTION].shape[-1])
     return samples[min(anchor, samples.batch_size[0] - 1)]
 
 

@@ -103,7 +103,7 @@ def ablation_table(results: Mapping[str, Mapping[str, object]], tasks: Sequence[
 
 
 @torch.no_grad()
-def plot_track_overlay(model, window, path: str | os.PathLike, rotate_180: bool = True, seed: int = 0,
+def plot_track_overlay(model, window, path: str | os.PathLike, seed: int = 0,
                        title: str = "held-out frame") -> Path | None:
     """Predicted tracks (sampled with the model, 10 DDIM steps) over the ground-truth tracks of
     ``window`` on its reference frame ``o_t``. Ground truth: green, filled where visible, hollow
@@ -118,11 +118,8 @@ def plot_track_overlay(model, window, path: str | os.PathLike, rotate_180: bool 
     pvis = torch.sigmoid(out["visibility"][0]).numpy() > 0.5 if "visibility" in out else np.ones(pred.shape[:2], bool)
     gt = window["tracks"].numpy()
     gvis = window["visibility"].numpy()
-    img = frames[0, -1].permute(1, 2, 0).numpy()
+    img = frames[0, -1].permute(1, 2, 0).numpy()  # upright: the env's own frames, as the model saw them
     S = img.shape[0]
-    if rotate_180:  # display only: the corner cameras render upside-down
-        img = img[::-1, ::-1]
-        pred, gt = (S - 1) - pred, (S - 1) - gt
     fig, axes = _subplots(1, 2, figsize=(9, 4.6))
     for ax, (name, tr, vis, col) in zip(axes, [("ground truth (sim)", gt, gvis, "tab:green"),
                                                ("JOPAT prediction", pred, pvis, "tab:orange")]):
@@ -150,15 +147,12 @@ def plot_track_overlay(model, window, path: str | os.PathLike, rotate_180: bool 
     return Path(path)
 
 
-def record_rollout_video(policy, env, path: str | os.PathLike, max_steps: int, rotate_180: bool = True,
-                         fps: int = 20) -> dict:
-    """Roll ``policy`` out once in ``env`` and write the frames to ``path`` (mp4 via PyAV)."""
+def record_rollout_video(policy, env, path: str | os.PathLike, max_steps: int, fps: int = 20) -> dict:
+    """Roll ``policy`` out once in ``env`` and write its frames, as the policy saw them, to ``path`` (mp4 via PyAV)."""
     from jopat_rl.loggers import MP4Logger
 
     td = env.rollout(max_steps, policy, break_when_any_done=True)
     frames = torch.cat([td["pixels"], td["next", "pixels"][-1:]])
-    if rotate_180:
-        frames = frames.flip(-1, -2)
     path = Path(path)
     logger = MP4Logger(path.stem, path.parent, fps=fps)
     logger.log_video(path.stem, frames.unsqueeze(0))

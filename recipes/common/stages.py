@@ -29,12 +29,16 @@ def make_data(cfg, *, demos: bool = True, videos: bool = True, batch_size: int, 
         with timeit("data"):
             return builders.make_folder_data(kind, dict(OmegaConf.to_container(d, resolve=True)), cfg_model(cfg),
                                              cfg.work_dir, batch_size, action_free=not demos, progress=progress)
+    from jopat_rl.data.windows import WindowSpec
+
+    model_cfg = cfg_model(cfg)
     with timeit("data"):
         return builders.make_metaworld_data(
             task=d.task if demos else None, num_demos=d.num_demos if demos else 0,
             video_tasks=list(d.video_tasks) if videos else [], videos_per_task=d.videos_per_task if videos else 0,
-            steps=d.steps, camera=d.camera, image_size=cfg_model(cfg).image_size, grid_size=cfg_model(cfg).track_grid[0],
-            work_dir=cfg.work_dir, batch_size=batch_size, seed=d.seed, noise=d.noise, progress=progress)
+            steps=d.steps, camera=d.camera, image_size=model_cfg.image_size, grid_size=model_cfg.track_grid[0],
+            work_dir=cfg.work_dir, batch_size=batch_size, spec=WindowSpec.from_config(model_cfg), seed=d.seed,
+            noise=d.noise, progress=progress)
 
 
 def cfg_model(cfg, **extra):
@@ -108,12 +112,14 @@ def write_report(cfg, run_dir: Path, model, results: dict, histories: dict, extr
     (run_dir / "success_table.md").write_text(
         f"Held-out seeds {list(cfg.eval.seeds)}, {cfg.eval.max_steps} steps max per episode.\n\n{table}\n")
     files["success_table"] = str(run_dir / "success_table.md")
-    rot = cfg.data.camera.startswith("corner")
     if model.cfg.has_track:
+        from jopat_rl.data.windows import WindowSpec
+
         win = builders.held_out_window(cfg.data.task, cfg.data.camera, model.cfg.image_size, model.cfg.track_grid[0],
                                        cfg.data.steps, seed=int(cfg.eval.seeds[0]), work_dir=cfg.work_dir,
-                                       anchor=int(cfg.eval.get("overlay_anchor", 10)))
-        p = report.plot_track_overlay(model, win, run_dir / "tracks_heldout.png", rotate_180=rot,
+                                       anchor=int(cfg.eval.get("overlay_anchor", 10)),
+                                       spec=WindowSpec.from_config(model.cfg))
+        p = report.plot_track_overlay(model, win, run_dir / "tracks_heldout.png",
                                       title=f"{cfg.data.task}, held-out seed {cfg.eval.seeds[0]}")
         files["tracks_heldout"] = str(p)
     if video:
@@ -121,8 +127,7 @@ def write_report(cfg, run_dir: Path, model, results: dict, histories: dict, extr
         env = factory(task=cfg.data.task, seed=int(cfg.eval.seeds[0]))
         try:
             files["rollout_video"] = report.record_rollout_video(builders.make_policy(model, seed=cfg.seed), env,
-                                                                 run_dir / "rollout.mp4", cfg.eval.max_steps,
-                                                                 rotate_180=rot)
+                                                                 run_dir / "rollout.mp4", cfg.eval.max_steps)
         finally:
             env.close()
     metrics = {

@@ -7,8 +7,6 @@ seeds: [0]
 max_steps: 150            # tiny scale; Meta-World's own horizon is 500
 camera: corner
 image_size: 64            # JOPATConfig.tiny() frames; a checkpoint's own cfg.image_size wins
-rotate_180: false         # as the training frames of the jopat-rl Meta-World recipes (unrotated
-                          # corner camera); true: upright frames, as MetaWorldEnv's default
 render: true              # render pixels even for state-based policies (exercises the perturbed render path)
 
 # columns: name -> perturbation spec (jopat_rl.envs.perturbations.parse_perturbations)

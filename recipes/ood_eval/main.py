@@ -14,9 +14,9 @@ resolved ``config.yaml``.
 Policies: ``expert`` (Meta-World scripted expert, reads the state), ``random``, or a checkpoint
 path (a ``JOPATWorldModel.save`` file or a training checkpoint, whose EMA weights are used, +
 ``make_jopat_policy``; the env then renders at the checkpoint's ``cfg.image_size`` with a
-``cfg.obs_history`` frame history). ``rotate_180`` (config) must match the frames the model was
-trained on: ``false`` for the jopat-rl Meta-World recipes, whose data comes unrotated from
-:class:`~jopat_rl.data.sources.MetaWorldRolloutSource`.
+``cfg.obs_history`` frame history). The env keeps ``MetaWorldEnv``'s camera convention (upright
+``corner*`` frames), the one the jopat-rl Meta-World recipes train on
+(:class:`~jopat_rl.data.sources.MetaWorldExpertSource`).
 """
 from __future__ import annotations
 
@@ -85,8 +85,7 @@ def run(cfg: dict) -> dict:
                                                image_size=cfg.get("image_size", 224))
             else:
                 kw = dict(camera=cfg.get("camera", "corner"), max_steps=cfg.get("max_steps"),
-                          image_size=cfg.get("image_size", 64), pixels=bool(cfg.get("render", True) or env_kwargs),
-                          rotate_180=cfg.get("rotate_180"))
+                          image_size=cfg.get("image_size", 64), pixels=bool(cfg.get("render", True) or env_kwargs))
                 kw.update(env_kwargs)
                 factory = partial(make_metaworld_env, perturbations=parse_perturbations(vspec), **kw)
             report = evaluate(policy, factory, episodes=int(cfg["episodes"]), seeds=cfg.get("seeds", [0]),
@@ -127,8 +126,6 @@ def main(argv=None) -> dict:
     p.add_argument("--episodes", type=int)
     p.add_argument("--seeds", nargs="+", type=int)
     p.add_argument("--max-steps", type=int)
-    p.add_argument("--rotate-180", action=argparse.BooleanOptionalAction, default=None,
-                   help="rotate the corner-camera frames upright (default: the config's rotate_180)")
     p.add_argument("--variants", nargs="+", help="subset of the config's variants, or NAME=SPEC pairs")
     p.add_argument("--policies", nargs="+", help="NAME=SPEC pairs (SPEC: expert, random or a checkpoint path)")
     a = p.parse_args(argv)
@@ -138,8 +135,6 @@ def main(argv=None) -> dict:
             cfg[k] = getattr(a, k)
     if a.max_steps is not None:
         cfg["max_steps"] = a.max_steps
-    if a.rotate_180 is not None:
-        cfg["rotate_180"] = a.rotate_180
     if a.variants:
         cfg["variants"] = {v.split("=", 1)[0]: (v.split("=", 1)[1] if "=" in v else cfg["variants"][v])
                            for v in a.variants}
