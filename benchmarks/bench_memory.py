@@ -42,8 +42,8 @@ from jopat_rl.data.sources import MetaWorldExpertSource
 from jopat_rl.data.windows import WindowSpec, build_window_samples, compute_window_tracks
 from jopat_rl.tracks.grid import query_grid
 from jopat_rl.training import TrainConfig, train
-from recipes.common.builders import make_model
 from jopat_rl.training.memory import MemoryTrace, malloc_trim
+from recipes.common.builders import make_model
 
 
 def long_run(steps: int, run_dir: str | Path, *, batch_size: int = 4, collect_every: int = 20, episode_steps: int = 40,

@@ -12,10 +12,9 @@ from jopat_rl import JOPATConfig
 from jopat_rl import keys as K
 from jopat_rl.data.buffers import FrameStore, mixed_buffer, samples_from_source, window_buffer
 from jopat_rl.data.sources import LeRobotSource, MetaWorldExpertSource, VideoFolderSource
-from jopat_rl.data.video import decode_video
 from jopat_rl.data.track_cache import TrackCache, extract_tracks
+from jopat_rl.data.video import decode_video
 from jopat_rl.data.windows import WindowSpec
-
 
 GRID = 10  # N = 100 points, 64x64 frames: the shapes of JOPATConfig.tiny()
 SPEC = WindowSpec.from_config(JOPATConfig.tiny())

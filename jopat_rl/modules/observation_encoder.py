@@ -2,7 +2,8 @@
 
 A torchvision ResNet-18 trunk (ImageNet normalisation, global average pool) is shared by
 both frames (the tiny preset swaps in :func:`small_cnn` to train quickly on a CPU); their
-512-d features, an optional proprioceptive state and an optional task embedding are concatenated and projected to the conditioning vector ``c_t``.
+512-d features, an optional proprioceptive state and an optional task embedding are
+concatenated and projected to the conditioning vector ``c_t``.
 
 Examples:
     >>> import torch

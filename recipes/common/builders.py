@@ -137,7 +137,6 @@ def make_metaworld_data(*, task: str | None, num_demos: int, video_tasks: Sequen
     Track caches under ``work_dir/tracks`` are reused by later runs."""
     from jopat_rl.data.buffers import FrameStore, samples_from_source, window_buffer
     from jopat_rl.data.track_cache import TrackCache, extract_tracks
-    from jopat_rl.data.windows import WindowSpec
 
     work_dir = Path(work_dir)
     groups = []

@@ -80,8 +80,8 @@ def run(cfg: dict) -> dict:
 
                 suite = cfg.get("libero", {}).get("suite", "libero_10")
 
-                def factory(task, seed, _v=vname):
-                    return make_libero_ood_env(_v, int(task), base_suite=suite, seed=seed,
+                def factory(task, seed, _v=vname, _suite=suite):
+                    return make_libero_ood_env(_v, int(task), base_suite=_suite, seed=seed,
                                                image_size=cfg.get("image_size", 224))
             else:
                 kw = dict(camera=cfg.get("camera", "corner"), max_steps=cfg.get("max_steps"),
