@@ -50,7 +50,6 @@ Example:
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -63,6 +62,7 @@ from torchrl.collectors import Collector
 from torchrl.data import Composite
 from torchrl.envs import EnvBase
 
+from jopat_rl.atomic import atomic_write_text
 from jopat_rl.keys import ACTION, PIXELS, PIXELS_HISTORY, STATE, SUCCESS
 
 __all__ = ["collect_demos", "collect_trajectory", "CollectSummary", "features_from_env", "SEED_FEATURE"]
@@ -141,11 +141,7 @@ def _read_sidecar(root: Path) -> dict:
 
 
 def _write_sidecar(root: Path, data: dict) -> None:
-    path = root / _SIDECAR
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
+    atomic_write_text(root / _SIDECAR, json.dumps(data, indent=1))
 
 
 def _open_existing(repo_id: str, root: Path, features: dict):

@@ -39,37 +39,29 @@ Example:
 
 from __future__ import annotations
 
-import os
 from typing import Sequence
 
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from jopat_rl.envs.rendering import (
     camera_extrinsics,
     camera_intrinsics,
     close_renderer,
+    default_headless_gl,
     make_renderer,
 )
+from jopat_rl.envs.specs import done_spec, image_hw, pixels_spec, reset_flags, reward_spec, step_flags, success_spec
 from jopat_rl.keys import PIXELS, STATE, SUCCESS
 
 __all__ = ["MetaWorldEnv", "make_metaworld_env", "METAWORLD_CAMERAS", "SIM_STATE"]
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 METAWORLD_CAMERAS = ("topview", "corner", "corner2", "corner3", "corner4", "behindGripper", "gripperPOV")
 SIM_STATE = "sim"  # nested key holding the ground-truth simulator state when ``sim_state=True``
 _STATE_DIM = 39
-
-
-def _hw(image_size: int | Sequence[int]) -> tuple[int, int]:
-    if isinstance(image_size, int):
-        return image_size, image_size
-    h, w = image_size
-    return int(h), int(w)
 
 
 class MetaWorldEnv(EnvBase):
@@ -121,11 +113,12 @@ class MetaWorldEnv(EnvBase):
         import metaworld  # local import: the extra is optional
 
         super().__init__(device=device, batch_size=torch.Size([]))
+        default_headless_gl()
         if camera not in METAWORLD_CAMERAS:
             raise ValueError(f"camera must be one of {METAWORLD_CAMERAS}, got {camera!r}")
         self.task = task
         self.camera = camera
-        self.height, self.width = _hw(image_size)
+        self.height, self.width = image_hw(image_size)
         self.use_pixels = pixels
         self.terminate_on_success = terminate_on_success
         self.rotate_180 = camera.startswith("corner") if rotate_180 is None else bool(rotate_180)
@@ -154,11 +147,10 @@ class MetaWorldEnv(EnvBase):
     def _make_specs(self) -> None:
         obs = {
             STATE: Unbounded(shape=(_STATE_DIM,), dtype=torch.float32, device=self.device),
-            SUCCESS: Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
+            SUCCESS: success_spec(self.device),
         }
         if self.use_pixels:
-            obs[PIXELS] = Bounded(0, 255, shape=(3, self.height, self.width), dtype=torch.uint8,
-                                  device=self.device)
+            obs[PIXELS] = pixels_spec(self.height, self.width, self.device)
         if self.use_sim_state:
             from jopat_rl.tracks.sim_ground_truth import physics_state_size
 
@@ -176,10 +168,8 @@ class MetaWorldEnv(EnvBase):
             )
         self.observation_spec = Composite(obs, device=self.device)
         self.action_spec = Bounded(-1.0, 1.0, shape=(4,), dtype=torch.float32, device=self.device)
-        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
-        flag = Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)
-        self.done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(),
-                                   device=self.device)
+        self.reward_spec = reward_spec(self.device)
+        self.done_spec = done_spec(self.device)
 
     # ------------------------------------------------------------- properties
     @property
@@ -260,8 +250,7 @@ class MetaWorldEnv(EnvBase):
         state, _ = self._env.reset()
         self.perturbations.after_reset(self)
         out = self._observation(state, False)
-        flag = torch.zeros(1, dtype=torch.bool, device=self.device)
-        out.update(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone())
+        out.update(reset_flags(self.device))
         return TensorDict(out, batch_size=[], device=self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -277,9 +266,7 @@ class MetaWorldEnv(EnvBase):
         out = self._observation(state, success)
         out.update(
             reward=torch.tensor([reward], dtype=torch.float32, device=self.device),
-            done=torch.tensor([terminated or truncated], device=self.device),
-            terminated=torch.tensor([terminated], device=self.device),
-            truncated=torch.tensor([truncated], device=self.device),
+            **step_flags(terminated, truncated, self.device),
         )
         return TensorDict(out, batch_size=[], device=self.device)
 

@@ -12,6 +12,8 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
+from jopat_rl.atomic import atomic_write_text
+
 __all__ = ["write_json", "plot_loss_curves", "success_table", "plot_track_overlay", "record_rollout_video",
            "ablation_table"]
 
@@ -26,12 +28,7 @@ def _subplots(nrows: int, ncols: int, figsize, **kwargs):
 
 
 def write_json(path: str | os.PathLike, data) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1, default=_default))
-    os.replace(tmp, path)
-    return path
+    return atomic_write_text(path, json.dumps(data, indent=1, default=_default))
 
 
 def _default(o):
