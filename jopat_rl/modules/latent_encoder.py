@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from jopat_rl.config import JOPATConfig
-from jopat_rl.modules.patching import unpatchify_3d
+from jopat_rl.modules.patching import patch_embed, unpatchify_3d
 
 
 class PooledPixelLatentEncoder(nn.Module):
@@ -81,8 +81,9 @@ class LatentPatchifier(nn.Module):
         super().__init__()
         self.conv = nn.Conv3d(cfg.latent_channels, cfg.hidden_dim, kernel_size=cfg.latent_patch, stride=cfg.latent_patch)
 
-    def forward(self, latent: torch.Tensor) -> torch.Tensor:
-        return self.conv(latent.transpose(1, 2)).flatten(2).transpose(1, 2)
+    def forward(self, latent: torch.Tensor, gemm: bool = False) -> torch.Tensor:
+        """``gemm=True``: the same map as one GEMM (see :func:`~jopat_rl.modules.patching.patch_embed`)."""
+        return patch_embed(self.conv, latent.transpose(1, 2), gemm)
 
 
 class LatentHead(nn.Module):

@@ -29,7 +29,7 @@ import torch
 from torch import nn
 
 from jopat_rl.config import JOPATConfig
-from jopat_rl.modules.patching import unpatchify_3d
+from jopat_rl.modules.patching import patch_embed, unpatchify_3d
 from jopat_rl.validation import check_shape
 
 
@@ -52,11 +52,12 @@ class TrackPatchifier(nn.Module):
         self.cfg = cfg
         self.conv = nn.Conv3d(2, cfg.hidden_dim, kernel_size=cfg.track_patch, stride=cfg.track_patch)
 
-    def forward(self, tracks: torch.Tensor) -> torch.Tensor:
+    def forward(self, tracks: torch.Tensor, gemm: bool = False) -> torch.Tensor:
+        """``gemm=True``: the same map as one GEMM (see :func:`~jopat_rl.modules.patching.patch_embed`)."""
         cfg = self.cfg
         check_shape("tracks", tracks, (cfg.track_horizon, cfg.num_track_points, 2))
         g = tracks_to_grid(tracks, cfg.track_grid, cfg.track_time_padding)
-        return self.conv(g).flatten(2).transpose(1, 2)
+        return patch_embed(self.conv, g, gemm)
 
 
 class _GridHead(nn.Module):
