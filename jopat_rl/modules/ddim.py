@@ -1,16 +1,20 @@
-"""DDIM noise schedule and deterministic sampler in plain tensor ops.
+"""DDIM for JOPAT: diffusers' ``DDIMScheduler`` schedule, our multi-modality, tensor-only loop.
 
-It reproduces diffusers' ``DDIMScheduler`` (``beta_schedule="squaredcos_cap_v2"``,
-``timestep_spacing="leading"``, ``set_alpha_to_one=True``, ``steps_offset=0``, ``eta=0``,
-epsilon prediction); ``tests/test_ddim.py`` checks it against diffusers within 1e-5.
+The noise schedule, :meth:`DDIMSampler.add_noise` and the inference timesteps come from
+diffusers' ``DDIMScheduler`` configured as :func:`make_scheduler` does
+(``beta_schedule="squaredcos_cap_v2"``, ``timestep_spacing="leading"``, ``set_alpha_to_one=True``,
+``steps_offset=0``, ``eta=0``); :meth:`DDIMSampler.step` is its update written on precomputed
+buffers. ``tests/test_ddim.py`` checks both against diffusers.
 
-It is our own code rather than a wrapper around diffusers for two JOPAT-specific reasons:
+The sampling loop is ours, for two JOPAT-specific reasons that diffusers' scheduler (one tensor,
+Python-side state advanced by ``set_timesteps``/``step``) does not cover:
 
-* several modalities are denoised in one loop, each with its own timestep, and any of them
-  can be *held fixed* at given clean values (timestep 0), which turns the same network into a
-  policy, a forward-dynamics model (tracks and latents given actions) or a video model;
-* the loop uses only tensor indexing and arithmetic (no ``.item()``, no Python-side
-  scheduler state), so it can be ``torch.compile``-d or CUDA-graph captured.
+* several modalities are denoised in one loop, each with its own timestep and its own clipping,
+  and any of them can be *held fixed* at given clean values (timestep 0), which turns the same
+  network into a policy, a forward-dynamics model (tracks and latents given actions) or a video
+  model;
+* the loop uses only tensor indexing and arithmetic on buffers (no ``.item()``, no scheduler
+  state), so it can be ``torch.compile``-d or CUDA-graph captured.
 
 Examples:
     >>> import torch
@@ -26,24 +30,29 @@ Examples:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping
 
 import torch
+from diffusers import DDIMScheduler
 from torch import nn
 
+PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
 
-def squaredcos_cap_v2_betas(num_train_timesteps: int, max_beta: float = 0.999) -> torch.Tensor:
-    """The cosine schedule of Nichol & Dhariwal (2021), as diffusers' ``squaredcos_cap_v2``."""
 
-    def alpha_bar(t: float) -> float:
-        return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
-
-    betas = [
-        min(1 - alpha_bar((i + 1) / num_train_timesteps) / alpha_bar(i / num_train_timesteps), max_beta)
-        for i in range(num_train_timesteps)
-    ]
-    return torch.tensor(betas, dtype=torch.float32)
+def make_scheduler(
+    num_train_timesteps: int, prediction_type: str = "epsilon", clip: float | None = None
+) -> DDIMScheduler:
+    """diffusers' ``DDIMScheduler`` as JOPAT configures it; ``clip`` clamps the predicted x0."""
+    return DDIMScheduler(
+        num_train_timesteps=num_train_timesteps,
+        beta_schedule="squaredcos_cap_v2",
+        timestep_spacing="leading",
+        set_alpha_to_one=True,
+        steps_offset=0,
+        prediction_type=prediction_type,
+        clip_sample=clip is not None,
+        clip_sample_range=1.0 if clip is None else float(clip),
+    )
 
 
 class DDIMSampler(nn.Module):
@@ -54,6 +63,8 @@ class DDIMSampler(nn.Module):
         num_inference_steps: denoising steps at sampling time (paper: 10).
         clip_sample: per-modality clamp of the predicted clean sample, e.g. ``{"action": 1.0}``;
             modalities not listed are not clipped (as diffusers with ``clip_sample=False``).
+        prediction_type: what the network predicts, as diffusers names it (``"epsilon"``,
+            ``"sample"`` or ``"v_prediction"``).
     """
 
     def __init__(
@@ -61,25 +72,31 @@ class DDIMSampler(nn.Module):
         num_train_timesteps: int = 100,
         num_inference_steps: int = 10,
         clip_sample: Mapping[str, float | None] | None = None,
+        prediction_type: str = "epsilon",
     ):
         super().__init__()
         if not 1 <= num_inference_steps <= num_train_timesteps:
             raise ValueError(
                 f"num_inference_steps={num_inference_steps} must lie in [1, num_train_timesteps={num_train_timesteps}]"
             )
+        if prediction_type not in PREDICTION_TYPES:
+            raise ValueError(f"prediction_type={prediction_type!r} is not one of {PREDICTION_TYPES}")
         self.num_train_timesteps = num_train_timesteps
         self.num_inference_steps = num_inference_steps
+        self.prediction_type = prediction_type
         self.clip_sample = {k: v for k, v in (clip_sample or {}).items() if v is not None}
-        betas = squaredcos_cap_v2_betas(num_train_timesteps)
-        alphas_cumprod = torch.cumprod(1.0 - betas, dim=0)
-        self.register_buffer("betas", betas, persistent=False)
+        # Training side (add_noise) goes through the scheduler itself; clipping is per modality
+        # in `step`, so the scheduler is built unclipped.
+        self.scheduler = make_scheduler(num_train_timesteps, prediction_type)
+        self.scheduler.set_timesteps(num_inference_steps)
+        alphas_cumprod = self.scheduler.alphas_cumprod.clone()
+        timesteps = self.scheduler.timesteps.clone()
+        # The previous timestep and its alpha, as DDIMScheduler.step computes them; the last step
+        # goes to final_alpha_cumprod (1 with set_alpha_to_one).
+        prev = timesteps - num_train_timesteps // num_inference_steps
+        final = self.scheduler.final_alpha_cumprod.to(alphas_cumprod.dtype)
+        alpha_prev = torch.where(prev >= 0, alphas_cumprod[prev.clamp(min=0)], final)
         self.register_buffer("alphas_cumprod", alphas_cumprod, persistent=False)
-        # "leading" spacing: [90, 80, ..., 0] for 100/10.
-        ratio = num_train_timesteps // num_inference_steps
-        timesteps = torch.arange(num_inference_steps - 1, -1, -1, dtype=torch.long) * ratio
-        prev = timesteps - ratio
-        # alpha of the previous step; the final step goes to alpha=1 (set_alpha_to_one).
-        alpha_prev = torch.where(prev >= 0, alphas_cumprod[prev.clamp(min=0)], torch.ones(()))
         self.register_buffer("inference_timesteps", timesteps, persistent=False)
         self.register_buffer("_alpha_t", alphas_cumprod[timesteps], persistent=False)
         self.register_buffer("_alpha_prev", alpha_prev, persistent=False)
@@ -90,22 +107,29 @@ class DDIMSampler(nn.Module):
         return torch.randint(0, self.num_train_timesteps, (batch_size,), device=device, generator=generator)
 
     def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
-        """``sqrt(abar_t) x0 + sqrt(1 - abar_t) eps`` with one timestep per batch element."""
-        a = self.alphas_cumprod[timesteps].to(x0.dtype)
-        a = a.reshape(a.shape + (1,) * (x0.ndim - a.ndim))
-        return a.sqrt() * x0 + (1 - a).sqrt() * noise
+        """``sqrt(abar_t) x0 + sqrt(1 - abar_t) eps``, one timestep per batch element (diffusers)."""
+        return self.scheduler.add_noise(x0, noise, timesteps)
 
     # --- sampling side --------------------------------------------------------------------
     def step(
         self,
         x_t: torch.Tensor,
-        eps: torch.Tensor,
+        model_output: torch.Tensor,
         alpha_t: torch.Tensor,
         alpha_prev: torch.Tensor,
         clip: float | None = None,
     ) -> torch.Tensor:
-        """One deterministic DDIM update (eta=0) given the cumulative alphas of both ends."""
-        x0 = (x_t - (1 - alpha_t).sqrt() * eps) / alpha_t.sqrt()
+        """``DDIMScheduler.step`` with eta=0, given the cumulative alphas of both ends as tensors."""
+        beta_t = 1 - alpha_t
+        if self.prediction_type == "epsilon":
+            x0 = (x_t - beta_t.sqrt() * model_output) / alpha_t.sqrt()
+            eps = model_output
+        elif self.prediction_type == "sample":
+            x0 = model_output
+            eps = (x_t - alpha_t.sqrt() * x0) / beta_t.sqrt()
+        else:  # v_prediction
+            x0 = alpha_t.sqrt() * x_t - beta_t.sqrt() * model_output
+            eps = alpha_t.sqrt() * model_output + beta_t.sqrt() * x_t
         if clip is not None:
             x0 = x0.clamp(-clip, clip)
         return alpha_prev.sqrt() * x0 + (1 - alpha_prev).sqrt() * eps
@@ -119,10 +143,10 @@ class DDIMSampler(nn.Module):
         """Denoise every modality in ``noise`` jointly; hold those in ``fixed`` at their values.
 
         Args:
-            denoise_fn: ``(x, timesteps) -> eps`` where ``x`` and ``timesteps`` are dicts keyed by
-                modality (timesteps are ``long [B]``) and ``eps`` holds a prediction per sampled
-                modality. Extra outputs (e.g. visibility logits) are returned from the last call
-                under their own keys.
+            denoise_fn: ``(x, timesteps) -> prediction`` where ``x`` and ``timesteps`` are dicts
+                keyed by modality (timesteps are ``long [B]``) and the prediction holds one tensor
+                per sampled modality (of ``prediction_type``). Extra outputs (e.g. visibility
+                logits) are returned from the last call under their own keys.
             noise: the initial Gaussian sample of each modality to generate.
             fixed: clean values of conditioning modalities; they enter every call at timestep 0.
 
@@ -152,4 +176,4 @@ class DDIMSampler(nn.Module):
         return {**x, **fixed, **extra}
 
 
-__all__ = ["DDIMSampler", "squaredcos_cap_v2_betas"]
+__all__ = ["DDIMSampler", "make_scheduler", "PREDICTION_TYPES"]

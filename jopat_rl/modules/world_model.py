@@ -68,7 +68,10 @@ class JOPATWorldModel(nn.Module):
             self.visibility_head = VisibilityHead(cfg)
         self.dit = JointDiT(cfg)
         self.sampler = DDIMSampler(
-            cfg.num_train_timesteps, cfg.num_inference_steps, clip_sample={"action": cfg.clip_action}
+            cfg.num_train_timesteps,
+            cfg.num_inference_steps,
+            clip_sample={"action": cfg.clip_action},
+            prediction_type=cfg.prediction_type,
         )
 
     # --- shapes ----------------------------------------------------------------------------
