@@ -6,7 +6,7 @@ encoder, once) and run the full 10-step DDIM sample of every modality of the var
 Variants (all in the same process, on the same weights, timed round-robin so that a change in
 machine load hits every variant alike):
 
-* ``reference``: :class:`~jopat_rl.modules.fast_sampling.ReferenceSampler`, sampled as the
+* ``reference``: ``ReferenceSampler`` (``benchmarks/reference_sampler.py``), sampled as the
   reference UWM code samples: eager under ``no_grad``, encoder once before the loop, full
   ``denoise`` per step, diffusers ``DDIMScheduler.step`` per modality, no fusion or caching.
 * ``ours``: :class:`~jopat_rl.modules.fast_sampling.FastSampler`, eager, inference mode.
@@ -41,8 +41,10 @@ import torch
 
 from jopat_rl import JOPATConfig
 from jopat_rl.modules import JOPATWorldModel
-from jopat_rl.modules.fast_sampling import FastSampler, ReferenceSampler
+from jopat_rl.modules.fast_sampling import FastSampler
 from jopat_rl.summary import denoise_flops, encoder_flops
+
+from benchmarks.reference_sampler import ReferenceSampler
 
 
 def machine_info(device: str) -> str:

@@ -1,7 +1,7 @@
 """The optimised sampling path agrees with the reference paths for the same noise.
 
 Reference paths: ``JOPATWorldModel.sample`` (our DDIMSampler loop) and the UWM-style
-baseline driven through diffusers' ``DDIMScheduler`` (``ReferenceSampler``).
+baseline driven through diffusers' ``DDIMScheduler`` (``benchmarks/reference_sampler.py``).
 Tolerance (fp32, CPU): ``atol=1e-4, rtol=1e-5`` on every returned tensor; the observed
 differences are ~1e-5 on values of magnitude ~30 (random weights make the latents grow).
 No timing assertions here: speed lives in benchmarks/bench_sampling.py.
@@ -12,7 +12,8 @@ import torch
 
 from jopat_rl import JOPATConfig
 from jopat_rl.modules import JOPATWorldModel, make_jopat_policy
-from jopat_rl.modules.fast_sampling import FastSampler, ReferenceSampler, fast_sampler
+from benchmarks.reference_sampler import ReferenceSampler
+from jopat_rl.modules.fast_sampling import FastSampler, fast_sampler
 
 ATOL, RTOL = 1e-4, 1e-5
 
