@@ -176,3 +176,60 @@ def test_bf16_weights_are_cast_from_the_live_parameters_at_every_chunk():
     fresh = FastSampler(model, autocast_dtype=torch.bfloat16).sample(cond, generator=torch.Generator().manual_seed(0))
     assert not torch.equal(before["action"], after["action"])
     torch.testing.assert_close(after["action"], fresh["action"], atol=0, rtol=0)
+
+
+def test_fast_path_runs_the_models_own_modules():
+    """One implementation: the sampler calls the blocks, the DiT and the patchifiers themselves."""
+    model = _model("joint", seed=9)
+    calls = {}
+    for name in ("dit", "dit.blocks.0", "latent_in", "track_in", "action_head", "visibility_head"):
+        model.get_submodule(name).register_forward_hook(lambda *_, n=name: calls.__setitem__(n, calls.get(n, 0) + 1))
+    FastSampler(model).sample(torch.randn(2, model.cfg.hidden_dim), generator=torch.Generator().manual_seed(0))
+    steps = model.cfg.num_inference_steps
+    assert calls == {"dit": steps, "dit.blocks.0": steps, "latent_in": steps, "track_in": steps,
+                     "action_head": steps, "visibility_head": 1}
+
+
+def test_precomputed_dit_inputs_match_the_plain_forward():
+    model = _model("joint", seed=10)
+    dit, b = model.dit, 3
+    g = torch.Generator().manual_seed(0)
+    tokens = {m: torch.randn(b, model.dit.slices[m].stop - model.dit.slices[m].start, 128, generator=g)
+              for m in dit.modalities}
+    cond = torch.randn(b, 128, generator=g)
+    steps = torch.tensor([90, 40, 0])
+    with torch.no_grad():
+        c_all = dit.step_condition(cond, {m: steps for m in dit.modalities})  # [S, B, D]
+        for i, t in enumerate(steps):
+            ts = {m: t.expand(b) for m in dit.modalities}
+            ref = dit(tokens, cond, ts)
+            torch.testing.assert_close(c_all[i], dit.condition(cond, ts), atol=1e-5, rtol=1e-5)
+            blocks, final = dit.modulation(c_all)
+            mod = ([tuple(x[i] for x in blk) for blk in blocks], tuple(x[i] for x in final))
+            weights = [blk.linear_weights() for blk in dit.blocks]
+            for fused in (False, True):
+                # "track" given as already-embedded tokens, as the sampler passes a fixed modality
+                const = dit.token_constants(b, {"track": tokens["track"]})
+                rest = {m: v for m, v in tokens.items() if m != "track"}
+                out = dit(rest, modulation=mod, constants=const, weights=weights, fused=fused)
+                for m in dit.modalities:
+                    torch.testing.assert_close(out[m], ref[m], atol=1e-5, rtol=1e-5)
+
+
+def test_gemm_patchifiers_equal_the_conv3d():
+    model = _model("joint", seed=11)
+    g = torch.Generator().manual_seed(0)
+    shapes = model.sample_shapes(3)
+    with torch.no_grad():
+        for mod, x in ((model.latent_in, torch.randn(shapes["latent"], generator=g)),
+                       (model.track_in, torch.rand(shapes["track"], generator=g) * 2 - 1)):
+            torch.testing.assert_close(mod(x, gemm=True), mod(x), atol=1e-5, rtol=1e-5)
+
+
+def test_fast_sampler_refuses_prediction_types_it_does_not_implement():
+    from jopat_rl.modules import DDIMSampler
+
+    model = _model("action_only")
+    model.sampler = DDIMSampler(100, 10, prediction_type="v_prediction")
+    with pytest.raises(NotImplementedError, match="epsilon"):
+        FastSampler(model)

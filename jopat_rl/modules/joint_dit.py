@@ -28,6 +28,8 @@ Examples:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -53,38 +55,94 @@ class TimestepEmbedder(nn.Module):
         return self.mlp(sinusoidal_embedding(t, self.freq_dim))
 
 
-def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    return x * (1 + scale.unsqueeze(1)) + shift.unsqueeze(1)
+_LN_EPS = 1e-6  # LayerNorm without affine parameters: AdaLN supplies scale and shift
+_GELU_APPROXIMATE = "tanh"
+
+
+def mul_add(input: torch.Tensor, t1: torch.Tensor, t2: torch.Tensor) -> torch.Tensor:
+    """``input + t1 * t2`` as a separate multiply and add: ``torch.addcmul`` without its fused
+    multiply-add rounding (the training path's numbers)."""
+    return input + t1 * t2
 
 
 class DiTBlock(nn.Module):
-    """Pre-norm transformer block with AdaLN-Zero (shift, scale, gate for attention and MLP)."""
+    """Pre-norm transformer block with AdaLN-Zero (shift, scale, gate for attention and MLP).
+
+    ``forward(x, c)`` computes the modulation from ``c``. Repeated calls with the same
+    conditioning (the denoising steps of a chunk) can pass precomputed inputs instead:
+
+    * ``mod``: this call's :meth:`modulation`, computed for all steps at once;
+    * ``weights``: the tensors of :meth:`linear_weights`, e.g. cast to bf16 once per chunk. Under
+      autocast each ``F.linear`` would cast its fp32 weight again at every call; taking the weights
+      as an argument keeps one block implementation (``torch.func.functional_call`` would swap
+      the parameters in and out at every call instead, a Python cost per call that is large next
+      to a small block);
+    * ``fused=True``: each modulation and gated residual is one ``addcmul``. Fewer kernels, but the
+      fused multiply-add rounds differently, so the default keeps a separate multiply and add and
+      with them the training numbers.
+    """
 
     def __init__(self, dim: int, num_heads: int, mlp_ratio: float, dropout: float = 0.0):
         super().__init__()
         self.num_heads = num_heads
         self.dropout = dropout
-        self.norm1 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
-        self.norm2 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         hidden = int(dim * mlp_ratio)
-        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, dim))
+        # Holds the MLP's parameters (state-dict names mlp.0, mlp.2); forward applies it through
+        # linear_weights so that the weights can be passed in.
+        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(_GELU_APPROXIMATE), nn.Linear(hidden, dim))
         self.adaLN = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
         nn.init.zeros_(self.adaLN[-1].weight)
         nn.init.zeros_(self.adaLN[-1].bias)
 
-    def forward(self, x: torch.Tensor, c: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
-        shift1, scale1, gate1, shift2, scale2, gate2 = self.adaLN(c).chunk(6, dim=-1)
+    def modulation(self, c: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``(shift1, 1 + scale1, gate1, shift2, 1 + scale2, gate2)``, each ``[..., B, 1, D]``, of
+        ``c [..., B, D]`` (leading dims: e.g. all denoising steps of a chunk in one GEMM)."""
+        shift1, scale1, gate1, shift2, scale2, gate2 = self.adaLN(c).unsqueeze(-2).chunk(6, dim=-1)
+        return shift1, 1 + scale1, gate1, shift2, 1 + scale2, gate2
+
+    def linear_weights(self) -> tuple[torch.Tensor, ...]:
+        """``(qkv W, b, proj W, b, fc1 W, b, fc2 W, b)``, the argument ``weights`` of :meth:`forward`."""
+        fc1, _, fc2 = self.mlp
+        return (self.qkv.weight, self.qkv.bias, self.proj.weight, self.proj.bias,
+                fc1.weight, fc1.bias, fc2.weight, fc2.bias)
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        c: torch.Tensor | None = None,
+        attn_mask: torch.Tensor | None = None,
+        *,
+        mod: Sequence[torch.Tensor] | None = None,
+        weights: Sequence[torch.Tensor] | None = None,
+        fused: bool = False,
+    ) -> torch.Tensor:
+        shift1, scale1, gate1, shift2, scale2, gate2 = self.modulation(c) if mod is None else mod
+        w = self.linear_weights() if weights is None else weights
+        fma = torch.addcmul if fused else mul_add
         b, n, d = x.shape
-        h = modulate(self.norm1(x), shift1, scale1)
-        q, k, v = self.qkv(h).view(b, n, 3, self.num_heads, d // self.num_heads).permute(2, 0, 3, 1, 4)
+        h = fma(shift1, F.layer_norm(x, (d,), eps=_LN_EPS), scale1)  # modulate: x * (1 + scale) + shift
+        q, k, v = F.linear(h, w[0], w[1]).view(b, n, 3, self.num_heads, d // self.num_heads).permute(2, 0, 3, 1, 4)
         a = F.scaled_dot_product_attention(
             q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
         )
-        x = x + gate1.unsqueeze(1) * self.proj(a.transpose(1, 2).reshape(b, n, d))
-        x = x + gate2.unsqueeze(1) * self.mlp(modulate(self.norm2(x), shift2, scale2))
-        return x
+        x = fma(x, gate1, F.linear(a.transpose(1, 2).reshape(b, n, d), w[2], w[3]))  # gated residual
+        h = fma(shift2, F.layer_norm(x, (d,), eps=_LN_EPS), scale2)
+        h = F.linear(F.gelu(F.linear(h, w[4], w[5]), approximate=_GELU_APPROXIMATE), w[6], w[7])  # self.mlp
+        return fma(x, gate2, h)
+
+
+class TokenConstants(NamedTuple):
+    """What :meth:`JointDiT.forward` adds to, or puts in, the token sequence, for repeated calls.
+
+    ``offsets[m]``: position + modality embedding of modality ``m``, ``[1, L_m, D]``, added to its
+    tokens; ``fixed[m]``: finished sequence parts ``[B, L_m, D]`` (the registers, and the tokens of
+    modalities held fixed during sampling, which are then not passed in ``tokens``).
+    """
+
+    offsets: dict[str, torch.Tensor]
+    fixed: dict[str, torch.Tensor]
 
 
 class JointDiT(nn.Module):
@@ -94,6 +152,14 @@ class JointDiT(nn.Module):
     ``timesteps[m]: long [B]`` for every modality ``m`` of the variant (in :attr:`modalities`
     order), ``cond: [B, D]`` and an optional ``keep[m]: bool [B]`` that removes modality ``m``
     of some samples as attention keys. It returns the final normalised tokens per modality.
+
+    For repeated calls with the same conditioning (the denoising steps of one chunk) the keyword
+    arguments replace per-call work by precomputed inputs: ``modulation`` (from
+    :meth:`modulation`, e.g. of :meth:`step_condition`) replaces ``cond`` and ``timesteps``,
+    ``constants`` (:meth:`token_constants`) the embedding sums, ``weights`` the blocks' linear
+    weights and ``fused`` selects the blocks' fused arithmetic (see :class:`DiTBlock`). Without
+    them, the sequence is summed in the training order, ``(tokens + modality) + position``, which
+    keeps the training numbers exact; the precomputed path adds one constant per token instead.
     """
 
     def __init__(self, cfg: JOPATConfig):
@@ -115,7 +181,6 @@ class JointDiT(nn.Module):
         self.modality_embed = nn.ParameterDict({m: nn.Parameter(torch.randn(1, 1, d) * 0.02) for m in counts})
         self.registers = nn.Parameter(torch.randn(1, cfg.num_registers, d) * 0.02)
         self.blocks = nn.ModuleList(DiTBlock(d, cfg.num_heads, cfg.mlp_ratio, cfg.dropout) for _ in range(cfg.depth))
-        self.final_norm = nn.LayerNorm(d, elementwise_affine=False, eps=1e-6)
         self.final_adaLN = nn.Sequential(nn.SiLU(), nn.Linear(d, 2 * d))
         nn.init.zeros_(self.final_adaLN[-1].weight)
         nn.init.zeros_(self.final_adaLN[-1].bias)
@@ -135,30 +200,81 @@ class JointDiT(nn.Module):
             embs.append(e)
         return self.cond_proj(torch.cat(embs, dim=-1))
 
+    def step_condition(self, cond: torch.Tensor, timesteps: dict[str, torch.Tensor]) -> torch.Tensor:
+        """:meth:`condition` of ``S`` steps at once: ``[S, B, D]`` for ``timesteps[m]: long [S]``
+        shared by the batch.
+
+        The projection is split column-wise, ``W [c; e] = W_c c + W_e e``, so the ``c_t`` part is
+        computed once and each timestep MLP runs once on all steps; equal to :meth:`condition`
+        per step up to float rounding.
+        """
+        d = cond.shape[-1]
+        embs = torch.cat([self.t_embedders[m](timesteps[m]) for m in self.modalities], dim=-1)  # [S, M*D]
+        w = self.cond_proj.weight
+        return F.linear(cond, w[:, :d]) + F.linear(embs, w[:, d:], self.cond_proj.bias).unsqueeze(-2)
+
+    def final_modulation(self, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(shift, 1 + scale)`` of the final layer, each ``[..., B, 1, D]``."""
+        shift, scale = self.final_adaLN(c).unsqueeze(-2).chunk(2, dim=-1)
+        return shift, 1 + scale
+
+    def modulation(self, c: torch.Tensor) -> tuple[list[tuple[torch.Tensor, ...]], tuple[torch.Tensor, ...]]:
+        """Every block's :meth:`DiTBlock.modulation` and the :meth:`final_modulation` of ``c``."""
+        return [blk.modulation(c) for blk in self.blocks], self.final_modulation(c)
+
+    def token_constants(self, batch: int, fixed_tokens: dict[str, torch.Tensor] | None = None) -> TokenConstants:
+        """Position + modality embeddings per modality, the finished registers, and the finished
+        tokens of ``fixed_tokens`` (tokeniser outputs of modalities held fixed)."""
+        pos = self.pos_embed
+        offsets = {m: pos[:, self.slices[m]] + self.modality_embed[m] for m in self.modalities}
+        fixed = {m: t + offsets[m] for m, t in (fixed_tokens or {}).items()}
+        if self.cfg.num_registers:
+            sl = self.slices["register"]
+            fixed["register"] = (self.registers + self.modality_embed["register"] + pos[:, sl]).expand(batch, -1, -1)
+        return TokenConstants(offsets, fixed)
+
+    def _sequence(self, tokens: dict[str, torch.Tensor], constants: TokenConstants | None) -> torch.Tensor:
+        if constants is None:
+            parts = [tokens[m] + self.modality_embed[m] for m in self.modalities]
+            if self.cfg.num_registers:
+                b = parts[0].shape[0]
+                parts.append(self.registers.expand(b, -1, -1) + self.modality_embed["register"])
+            return torch.cat(parts, dim=1) + self.pos_embed
+        parts = [constants.fixed[m] if m in constants.fixed else tokens[m] + constants.offsets[m]
+                 for m in self.modalities]
+        if self.cfg.num_registers:
+            parts.append(constants.fixed["register"])
+        return torch.cat(parts, dim=1)
+
     def forward(
         self,
         tokens: dict[str, torch.Tensor],
-        cond: torch.Tensor,
-        timesteps: dict[str, torch.Tensor],
+        cond: torch.Tensor | None = None,
+        timesteps: dict[str, torch.Tensor] | None = None,
         keep: dict[str, torch.Tensor] | None = None,
+        *,
+        modulation: tuple[Sequence[Sequence[torch.Tensor]], Sequence[torch.Tensor]] | None = None,
+        constants: TokenConstants | None = None,
+        weights: Sequence[Sequence[torch.Tensor]] | None = None,
+        fused: bool = False,
     ) -> dict[str, torch.Tensor]:
-        b = cond.shape[0]
-        c = self.condition(cond, timesteps, detach={m: ~k for m, k in (keep or {}).items()})
-        parts = [tokens[m] + self.modality_embed[m] for m in self.modalities]
-        if self.cfg.num_registers:
-            parts.append(self.registers.expand(b, -1, -1) + self.modality_embed["register"])
-        x = torch.cat(parts, dim=1) + self.pos_embed
+        if modulation is None:
+            c = self.condition(cond, timesteps, detach={m: ~k for m, k in (keep or {}).items()})
+            modulation = self.modulation(c)
+        block_mods, (shift, scale1p) = modulation
+        x = self._sequence(tokens, constants)
         attn_mask = None
         if keep is not None:
-            key_keep = torch.ones(b, self.seq_len, dtype=torch.bool, device=x.device)
+            key_keep = torch.ones(x.shape[0], self.seq_len, dtype=torch.bool, device=x.device)
             for m, k in keep.items():
                 key_keep[:, self.slices[m]] = k[:, None]
             attn_mask = key_keep[:, None, None, :]
-        for block in self.blocks:
-            x = block(x, c, attn_mask)
-        shift, scale = self.final_adaLN(c).chunk(2, dim=-1)
-        x = modulate(self.final_norm(x), shift, scale)
+        for i, block in enumerate(self.blocks):
+            x = block(x, attn_mask=attn_mask, mod=block_mods[i], weights=None if weights is None else weights[i],
+                      fused=fused)
+        fma = torch.addcmul if fused else mul_add
+        x = fma(shift, F.layer_norm(x, x.shape[-1:], eps=_LN_EPS), scale1p)
         return {m: x[:, self.slices[m]] for m in self.modalities}
 
 
-__all__ = ["JointDiT", "DiTBlock", "TimestepEmbedder", "sinusoidal_embedding"]
+__all__ = ["JointDiT", "DiTBlock", "TokenConstants", "TimestepEmbedder", "sinusoidal_embedding"]

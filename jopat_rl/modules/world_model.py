@@ -162,8 +162,9 @@ class JOPATWorldModel(nn.Module):
 
         ``fixed={"action": a}`` gives forward dynamics: tracks and latents given actions.
         ``fast=True`` uses the eager :class:`~jopat_rl.modules.fast_sampling.FastSampler`
-        (inference only: per-chunk constants, no dropout, no autograd); it draws the same noise
-        and agrees with this reference loop within 1e-4 (``tests/test_fast_sampling.py``).
+        (inference only: this model's own modules fed per-chunk constants, no autograd); it draws
+        the same noise and agrees with this reference loop within 1e-4
+        (``tests/test_fast_sampling.py``).
         """
         if fast:
             from jopat_rl.modules.fast_sampling import fast_sampler
