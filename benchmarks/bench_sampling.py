@@ -39,12 +39,11 @@ import time
 
 import torch
 
+from benchmarks.reference_sampler import ReferenceSampler
 from jopat_rl import JOPATConfig
 from jopat_rl.modules import JOPATWorldModel
 from jopat_rl.modules.fast_sampling import FastSampler
 from jopat_rl.summary import denoise_flops, encoder_flops
-
-from benchmarks.reference_sampler import ReferenceSampler
 
 
 def machine_info(device: str) -> str:

@@ -57,10 +57,12 @@ def check_config(saved: dict | None, current: dict, where: str) -> None:
         raise ValueError(f"{where} was written for another model config ({listed}); nothing was loaded")
 
 
-def load_state_strictly(model: nn.Module, state: dict, where: str, ignore_prefix: str = "target_encoder.") -> None:
-    """Load ``state`` only if every key and shape matches (frozen ``ignore_prefix`` weights aside)."""
-    own = {k: v for k, v in model.state_dict().items() if not k.startswith(ignore_prefix)}
-    theirs = {k: v for k, v in state.items() if not k.startswith(ignore_prefix)}
+def load_state_strictly(model: nn.Module, state: dict, where: str, ignore_prefix: str | None = None) -> None:
+    """Load ``state`` only if every key and shape matches (frozen ``ignore_prefix`` weights aside,
+    e.g. :data:`jopat_rl.modules.world_model.FROZEN_PREFIX`)."""
+    kept = (lambda k: not k.startswith(ignore_prefix)) if ignore_prefix else (lambda k: True)
+    own = {k: v for k, v in model.state_dict().items() if kept(k)}
+    theirs = {k: v for k, v in state.items() if kept(k)}
     missing = sorted(set(own) - set(theirs))
     unexpected = sorted(set(theirs) - set(own))
     shapes = [f"{k}: {list(theirs[k].shape)} vs {list(own[k].shape)}" for k in own if k in theirs and theirs[k].shape != own[k].shape]

@@ -120,7 +120,7 @@ def test_fixed_modality_is_held_at_timestep_zero():
 
     out = ours.sample(denoise, noise={"track": torch.randn(2, 19, 4, 2)}, fixed={"action": given})
     assert len(seen) == 10
-    for a, ta, tp in seen:
+    for a, ta, _tp in seen:
         torch.testing.assert_close(a, given)
         assert (ta == 0).all()
     assert [int(s[2][0]) for s in seen] == list(range(90, -1, -10))

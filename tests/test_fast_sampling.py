@@ -10,9 +10,9 @@ No timing assertions here: speed lives in benchmarks/bench_sampling.py.
 import pytest
 import torch
 
+from benchmarks.reference_sampler import ReferenceSampler
 from jopat_rl import JOPATConfig
 from jopat_rl.modules import JOPATWorldModel, make_jopat_policy
-from benchmarks.reference_sampler import ReferenceSampler
 from jopat_rl.modules.fast_sampling import FastSampler, fast_sampler
 
 ATOL, RTOL = 1e-4, 1e-5

@@ -26,7 +26,6 @@ Examples:
 from __future__ import annotations
 
 import os
-import tempfile
 
 import torch
 from torch import nn
@@ -40,7 +39,8 @@ from jopat_rl.modules.observation_encoder import ObservationEncoder
 from jopat_rl.modules.track_patchifier import TrackHead, TrackPatchifier, VisibilityHead
 from jopat_rl.validation import check_shape, check_uint8
 
-_FROZEN_PREFIX = "target_encoder."
+# State-dict prefix of the frozen target encoder: its weights live in their own folder, never in checkpoints.
+FROZEN_PREFIX = "target_encoder."
 
 
 class JOPATWorldModel(nn.Module):
@@ -200,21 +200,13 @@ class JOPATWorldModel(nn.Module):
     # --- persistence ------------------------------------------------------------------------------
     def trainable_state_dict(self) -> dict[str, torch.Tensor]:
         """Everything but the frozen target encoder, whose weights live in their own folder."""
-        return {k: v for k, v in self.state_dict().items() if not k.startswith(_FROZEN_PREFIX)}
+        return {k: v for k, v in self.state_dict().items() if not k.startswith(FROZEN_PREFIX)}
 
     def save(self, path: str | os.PathLike) -> None:
-        """Config, weights and normalisation statistics, written atomically (temp file + rename)."""
-        payload = {"config": self.cfg.to_dict(), "state_dict": self.trainable_state_dict()}
-        directory = os.path.dirname(os.path.abspath(path))
-        os.makedirs(directory, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=directory, suffix=".tmp")
-        os.close(fd)
-        try:
-            torch.save(payload, tmp)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
+        """Config, weights and normalisation statistics, written atomically (:mod:`jopat_rl.atomic`)."""
+        from jopat_rl.atomic import atomic_torch_save
+
+        atomic_torch_save({"config": self.cfg.to_dict(), "state_dict": self.trainable_state_dict()}, path)
 
     @classmethod
     def load(cls, path: str | os.PathLike, map_location="cpu", **config_overrides) -> JOPATWorldModel:
@@ -226,7 +218,7 @@ class JOPATWorldModel(nn.Module):
             raise ValueError(f"{path} is not a JOPATWorldModel.save file (keys {sorted(payload)[:6]})")
         cfg = JOPATConfig.from_dict({**payload["config"], **config_overrides})
         model = cls(cfg)
-        load_state_strictly(model, payload["state_dict"], f"checkpoint {path}", ignore_prefix=_FROZEN_PREFIX)
+        load_state_strictly(model, payload["state_dict"], f"checkpoint {path}", ignore_prefix=FROZEN_PREFIX)
         return model.to(map_location) if map_location not in (None, "cpu") else model
 
-__all__ = ["JOPATWorldModel"]
+__all__ = ["JOPATWorldModel", "FROZEN_PREFIX"]

@@ -40,21 +40,21 @@ from torch import nn
 from jopat_rl.atomic import atomic_torch_save
 from jopat_rl.checkpoint_io import check_config, load_state_strictly, read_checkpoint
 from jopat_rl.config import JOPATConfig
+from jopat_rl.modules.world_model import FROZEN_PREFIX
 from jopat_rl.training.distributed import unwrap_model
 from jopat_rl.training.seeding import get_rng_state, set_rng_state
 
 __all__ = ["CheckpointManager", "load_world_model"]
 
 _NAME = re.compile(r"^ckpt_(\d{8})\.pt$")
-_FROZEN_PREFIX = "target_encoder."
 
 
 def _model_state(model: nn.Module) -> dict:
-    return {k: v for k, v in unwrap_model(model).state_dict().items() if not k.startswith(_FROZEN_PREFIX)}
+    return {k: v for k, v in unwrap_model(model).state_dict().items() if not k.startswith(FROZEN_PREFIX)}
 
 
 def _load_model_state(model: nn.Module, state: dict, where: str) -> None:
-    load_state_strictly(unwrap_model(model), state, where, ignore_prefix=_FROZEN_PREFIX)
+    load_state_strictly(unwrap_model(model), state, where, ignore_prefix=FROZEN_PREFIX)
 
 
 class CheckpointManager:
