@@ -48,19 +48,17 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from jopat_rl.envs.rendering import (
-    camera_extrinsics,
-    camera_intrinsics,
     close_renderer,
     default_headless_gl,
     make_renderer,
 )
+from jopat_rl.envs.sim_state import SIM_STATE, read_sim_state, sim_state_spec
 from jopat_rl.envs.specs import done_spec, image_hw, pixels_spec, reset_flags, reward_spec, step_flags, success_spec
 from jopat_rl.keys import PIXELS, STATE, SUCCESS
 
-__all__ = ["MetaWorldEnv", "make_metaworld_env", "METAWORLD_CAMERAS", "SIM_STATE"]
+__all__ = ["MetaWorldEnv", "make_metaworld_env", "METAWORLD_CAMERAS"]
 
 METAWORLD_CAMERAS = ("topview", "corner", "corner2", "corner3", "corner4", "behindGripper", "gripperPOV")
-SIM_STATE = "sim"  # nested key holding the ground-truth simulator state when ``sim_state=True``
 _STATE_DIM = 39
 
 
@@ -152,20 +150,7 @@ class MetaWorldEnv(EnvBase):
         if self.use_pixels:
             obs[PIXELS] = pixels_spec(self.height, self.width, self.device)
         if self.use_sim_state:
-            from jopat_rl.tracks.sim_ground_truth import physics_state_size
-
-            m = self._env.model
-            f32 = dict(dtype=torch.float32, device=self.device)
-            obs[SIM_STATE] = Composite(
-                body_xpos=Unbounded(shape=(m.nbody, 3), **f32),
-                body_xquat=Unbounded(shape=(m.nbody, 4), **f32),
-                qpos=Unbounded(shape=(m.nq,), **f32),
-                qvel=Unbounded(shape=(m.nv,), **f32),
-                cam_intrinsics=Unbounded(shape=(3, 3), **f32),
-                cam_extrinsics=Unbounded(shape=(4, 4), **f32),
-                physics_state=Unbounded(shape=(physics_state_size(m),), dtype=torch.float64, device=self.device),
-                device=self.device,
-            )
+            obs[SIM_STATE] = sim_state_spec(self._env.model, self.device)
         self.observation_spec = Composite(obs, device=self.device)
         self.action_spec = Bounded(-1.0, 1.0, shape=(4,), dtype=torch.float32, device=self.device)
         self.reward_spec = reward_spec(self.device)
@@ -214,22 +199,6 @@ class MetaWorldEnv(EnvBase):
             img = img[::-1, ::-1]
         return np.ascontiguousarray(img)
 
-    def _sim_state(self) -> TensorDict:
-        from jopat_rl.tracks.sim_ground_truth import get_physics_state
-
-        m, d = self._env.model, self._env.data
-        f = dict(dtype=torch.float32, device=self.device)
-        return TensorDict(
-            body_xpos=torch.as_tensor(d.xpos.copy(), **f),
-            body_xquat=torch.as_tensor(d.xquat.copy(), **f),
-            qpos=torch.as_tensor(d.qpos.copy(), **f),
-            qvel=torch.as_tensor(d.qvel.copy(), **f),
-            cam_intrinsics=torch.as_tensor(camera_intrinsics(m, self.camera, self.height, self.width), **f),
-            cam_extrinsics=torch.as_tensor(camera_extrinsics(m, d, self.camera, self.rotate_180), **f),
-            physics_state=torch.as_tensor(get_physics_state(m, d), dtype=torch.float64, device=self.device),
-            batch_size=[], device=self.device,
-        )
-
     def _observation(self, state: np.ndarray, success: bool) -> dict:
         out = {
             STATE: torch.as_tensor(np.asarray(state, dtype=np.float32), device=self.device),
@@ -238,7 +207,8 @@ class MetaWorldEnv(EnvBase):
         if self.use_pixels:
             out[PIXELS] = torch.from_numpy(self.render_rgb()).permute(2, 0, 1).contiguous().to(self.device)
         if self.use_sim_state:
-            out[SIM_STATE] = self._sim_state()
+            out[SIM_STATE] = read_sim_state(self._env.model, self._env.data, self.camera, self.height, self.width,
+                                            self.rotate_180, self.device)
         return out
 
     # ------------------------------------------------------------ EnvBase API

@@ -12,7 +12,6 @@ package's native convention. The package's renderer is replaced by a fast one
 (no shadows, reflections or MSAA) unless ``fast_render=False``.
 
 Example:
-    >>> import os;     'egl'
     >>> from torchrl.envs.utils import check_env_specs
     >>> env = make_so101_env("SO101PickPlace-v0", seed=0, image_size=64)
     >>> check_env_specs(env)
@@ -32,12 +31,11 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 
 from jopat_rl.envs.rendering import (
-    camera_extrinsics,
-    camera_intrinsics,
     close_renderer,
     default_headless_gl,
     make_renderer,
 )
+from jopat_rl.envs.sim_state import SIM_STATE, read_sim_state, sim_state_spec
 from jopat_rl.envs.specs import done_spec, image_hw, pixels_spec, reset_flags, reward_spec, step_flags, success_spec
 from jopat_rl.keys import PIXELS, STATE, SUCCESS
 
@@ -131,12 +129,7 @@ class SO101SimEnv(EnvBase):
         if self.privileged:
             obs[EXPERT_STATE] = Unbounded(shape=(9,), **f32)
         if self.use_sim_state:
-            m = self._env.model
-            obs["sim"] = Composite(
-                body_xpos=Unbounded(shape=(m.nbody, 3), **f32), body_xquat=Unbounded(shape=(m.nbody, 4), **f32),
-                qpos=Unbounded(shape=(m.nq,), **f32), qvel=Unbounded(shape=(m.nv,), **f32),
-                cam_intrinsics=Unbounded(shape=(3, 3), **f32), cam_extrinsics=Unbounded(shape=(4, 4), **f32),
-                device=self.device)
+            obs[SIM_STATE] = sim_state_spec(self._env.model, self.device)
         self.observation_spec = Composite(obs, device=self.device)
         self.action_spec = Bounded(torch.tensor([-1.0, -1.0, -1.0, 0.0]), torch.tensor([1.0, 1.0, 1.0, 1.0]),
                                    shape=(4,), **f32)
@@ -163,14 +156,8 @@ class SO101SimEnv(EnvBase):
             vec = np.concatenate([e.ik_point_pos, e.data.sensor("block_pos").data, self._goal()]).astype(np.float32)
             out[EXPERT_STATE] = torch.as_tensor(vec, device=self.device)
         if self.use_sim_state:
-            m, d = self._env.model, self._env.data
-            f = dict(dtype=torch.float32, device=self.device)
-            out["sim"] = TensorDict(
-                body_xpos=torch.as_tensor(d.xpos.copy(), **f), body_xquat=torch.as_tensor(d.xquat.copy(), **f),
-                qpos=torch.as_tensor(d.qpos.copy(), **f), qvel=torch.as_tensor(d.qvel.copy(), **f),
-                cam_intrinsics=torch.as_tensor(camera_intrinsics(m, _CAMERA, self.height, self.width), **f),
-                cam_extrinsics=torch.as_tensor(camera_extrinsics(m, d, _CAMERA), **f),
-                batch_size=[], device=self.device)
+            out[SIM_STATE] = read_sim_state(self._env.model, self._env.data, _CAMERA, self.height, self.width, False,
+                                            self.device)
         return out
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
