@@ -28,7 +28,7 @@ policies:
   # jopat: runs/train/model.pt
 
 # LIBERO (env: libero): the variants are LIBERO-PRO suites / jopat-rl init-range widening,
-# see jopat_rl.envs.perturbations_libero.LIBERO_OOD_VARIANTS; tasks are libero_10 task ids.
+# see jopat_rl.envs.perturbations.libero.LIBERO_OOD_VARIANTS; tasks are libero_10 task ids.
 libero:
   suite: libero_10
   variants: [clean, init_range, object, distractor]

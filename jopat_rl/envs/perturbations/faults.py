@@ -1,5 +1,5 @@
 """Simulator faults injected on purpose, to test that evaluation survives them
-(:class:`jopat_rl.evaluation.FaultGuard`)."""
+(:class:`jopat_rl.envs.fault_guard.FaultGuard`)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
