@@ -53,7 +53,16 @@ from jopat_rl.envs.rendering import (
     make_renderer,
 )
 from jopat_rl.envs.sim_state import SIM_STATE, read_sim_state, sim_state_spec
-from jopat_rl.envs.specs import done_spec, image_hw, pixels_spec, reset_flags, reward_spec, step_flags, success_spec
+from jopat_rl.envs.specs import (
+    done_spec,
+    image_hw,
+    pixels_spec,
+    read_action,
+    reset_flags,
+    reward_spec,
+    step_flags,
+    success_spec,
+)
 from jopat_rl.keys import PIXELS, STATE, SUCCESS
 
 __all__ = ["MetaWorldEnv", "make_metaworld_env", "METAWORLD_CAMERAS"]
@@ -224,10 +233,7 @@ class MetaWorldEnv(EnvBase):
         return TensorDict(out, batch_size=[], device=self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action")
-        if action.shape[-1] != 4:
-            raise ValueError(f"key 'action': expected shape [..., 4], got {tuple(action.shape)}")
-        action = np.clip(action.detach().cpu().numpy().astype(np.float32), -1.0, 1.0)
+        action = np.clip(read_action(tensordict, 4), -1.0, 1.0)
         self.perturbations.before_step(self)
         state, reward, _, _, info = self._env.step(action)
         success = bool(info.get("success", 0.0) >= 1.0)

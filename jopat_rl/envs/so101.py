@@ -36,7 +36,16 @@ from jopat_rl.envs.rendering import (
     make_renderer,
 )
 from jopat_rl.envs.sim_state import SIM_STATE, read_sim_state, sim_state_spec
-from jopat_rl.envs.specs import done_spec, image_hw, pixels_spec, reset_flags, reward_spec, step_flags, success_spec
+from jopat_rl.envs.specs import (
+    done_spec,
+    image_hw,
+    pixels_spec,
+    read_action,
+    reset_flags,
+    reward_spec,
+    step_flags,
+    success_spec,
+)
 from jopat_rl.keys import PIXELS, STATE, SUCCESS
 
 __all__ = ["SO101SimEnv", "make_so101_env", "import_so101", "SO101_TASKS", "EXPERT_STATE"]
@@ -169,11 +178,7 @@ class SO101SimEnv(EnvBase):
         return TensorDict(out, batch_size=[], device=self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action")
-        if action.shape[-1] != 4:
-            raise ValueError(f"key 'action': expected shape [..., 4], got {tuple(action.shape)}")
-        a = action.detach().cpu().numpy().astype(np.float32)
-        a = np.clip(a, [-1, -1, -1, 0], [1, 1, 1, 1])
+        a = np.clip(read_action(tensordict, 4), [-1, -1, -1, 0], [1, 1, 1, 1])
         gym_obs, reward, terminated, _, info = self._env.step(a)
         self._steps += 1
         success = bool(info.get("succeed", False))

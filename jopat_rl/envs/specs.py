@@ -9,10 +9,12 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import numpy as np
 import torch
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
-__all__ = ["image_hw", "pixels_spec", "success_spec", "reward_spec", "done_spec", "reset_flags", "step_flags"]
+__all__ = ["image_hw", "pixels_spec", "success_spec", "reward_spec", "done_spec", "reset_flags", "step_flags",
+           "read_action"]
 
 
 def image_hw(image_size: int | Sequence[int]) -> tuple[int, int]:
@@ -55,3 +57,11 @@ def step_flags(terminated: bool, truncated: bool, device) -> dict[str, torch.Ten
         "terminated": torch.tensor([terminated], device=device),
         "truncated": torch.tensor([truncated], device=device),
     }
+
+
+def read_action(tensordict, dim: int) -> np.ndarray:
+    """The ``"action"`` entry as float32 numpy ``[..., dim]``; another last dim raises, naming the key."""
+    action = tensordict.get("action")
+    if action.shape[-1] != dim:
+        raise ValueError(f"key 'action': expected shape [..., {dim}], got {tuple(action.shape)}")
+    return action.detach().cpu().numpy().astype(np.float32)
