@@ -36,7 +36,10 @@ def main(run, recipe_file: str, config_name: str = "config") -> None:
     import hydra
 
     translate_argv()
-    config_dir = str(Path(recipe_file).resolve().parent)
+    config_dir = Path(recipe_file).resolve().parent
+    if not any(a.startswith("hydra.job.name=") for a in sys.argv):
+        sys.argv.insert(1, f"hydra.job.name={config_dir.name}")  # the log is <recipe>.log, as with a script per recipe
+    config_dir = str(config_dir)
 
     @hydra.main(config_path=config_dir, config_name=config_name, version_base=None)
     def _main(cfg) -> None:
