@@ -28,14 +28,11 @@ import sys
 from dataclasses import dataclass
 
 import mujoco
-import numpy as np
 
 __all__ = [
     "RenderSettings",
     "apply_fast_settings",
     "make_renderer",
-    "camera_intrinsics",
-    "camera_extrinsics",
     "close_renderer",
 ]
 
@@ -109,39 +106,3 @@ def close_renderer(renderer: mujoco.Renderer | None) -> None:
         renderer.close()
     except Exception:  # noqa: BLE001 - teardown must not mask the caller's own errors
         pass
-
-
-def camera_intrinsics(model: mujoco.MjModel, camera: int | str, height: int, width: int) -> np.ndarray:
-    """Pinhole ``K`` (3x3, pixels) of a MuJoCo camera rendered at ``height x width``.
-
-    MuJoCo's ``fovy`` is the vertical field of view; pixels are square.
-    """
-    cam_id = camera if isinstance(camera, int) else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
-    if cam_id < 0:
-        raise ValueError(f"camera {camera!r} not found in the model")
-    fovy = np.deg2rad(float(model.cam_fovy[cam_id]))
-    f = 0.5 * height / np.tan(0.5 * fovy)
-    return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
-
-
-def camera_extrinsics(model: mujoco.MjModel, data: mujoco.MjData, camera: int | str,
-                      rotate_180: bool = False) -> np.ndarray:
-    """World-to-camera 4x4 transform in the OpenCV convention (+x right, +y down, +z forward).
-
-    MuJoCo cameras look down their -z axis with +y up, so y and z are flipped. With
-    ``rotate_180=True`` the image is assumed to have been rotated by 180 degrees after
-    rendering (as the Meta-World ``corner*`` envs do), which flips x and y as well.
-    """
-    cam_id = camera if isinstance(camera, int) else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
-    if cam_id < 0:
-        raise ValueError(f"camera {camera!r} not found in the model")
-    r_wc = data.cam_xmat[cam_id].reshape(3, 3)  # columns: camera axes in world frame
-    flip = np.diag([1.0, -1.0, -1.0])
-    if rotate_180:
-        flip = np.diag([-1.0, 1.0, -1.0])
-    r_cw = flip @ r_wc.T
-    t = -r_cw @ data.cam_xpos[cam_id]
-    out = np.eye(4)
-    out[:3, :3] = r_cw
-    out[:3, 3] = t
-    return out

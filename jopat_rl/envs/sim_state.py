@@ -13,8 +13,6 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import Composite, Unbounded
 
-from jopat_rl.envs.rendering import camera_extrinsics, camera_intrinsics
-
 __all__ = ["SIM_STATE", "sim_state_spec", "read_sim_state"]
 
 SIM_STATE = "sim"
@@ -38,8 +36,13 @@ def sim_state_spec(model, device) -> Composite:
 
 
 def read_sim_state(model, data, camera, height: int, width: int, rotate_180: bool, device) -> TensorDict:
-    """The current ``"sim"`` entry of ``model``/``data`` seen through ``camera`` at ``height x width``."""
-    from jopat_rl.tracks.sim_ground_truth import get_physics_state
+    """The current ``"sim"`` entry of ``model``/``data`` seen through ``camera`` at ``height x width``.
+
+    The camera model is the ground-truth tracker's (:class:`~jopat_rl.tracks.sim_ground_truth.PinholeCamera`),
+    so the env's intrinsics/extrinsics and its tracks cannot disagree."""
+    from jopat_rl.tracks.sim_ground_truth import PinholeCamera, camera_id, get_physics_state
+
+    cam = PinholeCamera.from_mujoco(model, data, camera_id(model, camera), width, height, rotate_180)
 
     f = dict(dtype=torch.float32, device=device)
     return TensorDict(
@@ -47,8 +50,8 @@ def read_sim_state(model, data, camera, height: int, width: int, rotate_180: boo
         body_xquat=torch.as_tensor(data.xquat.copy(), **f),
         qpos=torch.as_tensor(data.qpos.copy(), **f),
         qvel=torch.as_tensor(data.qvel.copy(), **f),
-        cam_intrinsics=torch.as_tensor(camera_intrinsics(model, camera, height, width), **f),
-        cam_extrinsics=torch.as_tensor(camera_extrinsics(model, data, camera, rotate_180), **f),
+        cam_intrinsics=torch.as_tensor(cam.intrinsics(), **f),
+        cam_extrinsics=torch.as_tensor(cam.extrinsics(), **f),
         physics_state=torch.as_tensor(get_physics_state(model, data), dtype=torch.float64, device=device),
         batch_size=[], device=device,
     )

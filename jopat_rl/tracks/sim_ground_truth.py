@@ -55,7 +55,7 @@ import torch
 from jopat_rl.tracks.base import PointTracker, TrackResult, check_queries, in_frame
 
 __all__ = ["PinholeCamera", "SimFrame", "Anchors", "SimGroundTruthTracker", "get_physics_state", "set_physics_state",
-           "physics_state_size", "PHYSICS_STATE_SPEC"]
+           "physics_state_size", "PHYSICS_STATE_SPEC", "camera_id"]
 
 _BACKGROUND = -1  # segmentation shows no geom
 _OTHER = -2  # segmentation shows a non-geom object (site, flex, skin): never matched
@@ -91,6 +91,14 @@ def set_physics_state(model: mujoco.MjModel, data: mujoco.MjData, state: np.ndar
     mujoco.mj_forward(model, data)
 
 
+def camera_id(model: mujoco.MjModel, camera: str | int) -> int:
+    """The id of ``camera`` (a name or an id) in ``model``; an unknown camera raises, listing the model's."""
+    cam_id = camera if isinstance(camera, int) else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    if cam_id < 0 or cam_id >= model.ncam:
+        raise ValueError(f"camera {camera!r} not found; model cameras: {[model.camera(i).name for i in range(model.ncam)]}")
+    return int(cam_id)
+
+
 _CV_AXES = np.array([1.0, -1.0, -1.0])  # OpenCV axes of a MuJoCo camera: (x, -y, -z)
 _CV_AXES_ROTATED = np.array([-1.0, 1.0, -1.0])  # ... of its image rotated by 180 degrees: (-x, y, -z)
 
@@ -123,6 +131,17 @@ class PinholeCamera:
     def world_to_cv(self, p: np.ndarray) -> np.ndarray:
         pc = (p - self.pos) @ self.rot  # R^T (p - pos), row vectors
         return pc * self.axes
+
+    def intrinsics(self) -> np.ndarray:
+        """``K`` (3x3, pixels)."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def extrinsics(self) -> np.ndarray:
+        """World-to-camera 4x4 transform in OpenCV axes: ``world_to_cv(p) = E[:3, :3] p + E[:3, 3]``."""
+        r_cw = self.axes[:, None] * self.rot.T
+        out = np.eye(4)
+        out[:3, :3], out[:3, 3] = r_cw, -r_cw @ self.pos
+        return out
 
     def project(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World points ``[N, 3]`` -> pixel ``[N, 2]`` and optical-axis depth ``[N]``."""
@@ -180,10 +199,7 @@ class SimGroundTruthTracker(PointTracker):
                  rotate_180: bool = False):
         self.model = model
         self.rotate_180 = bool(rotate_180)
-        self.cam_id = camera if isinstance(camera, int) else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
-        if self.cam_id < 0 or self.cam_id >= model.ncam:
-            raise ValueError(f"camera {camera!r} not found; model cameras: "
-                             f"{[model.camera(i).name for i in range(model.ncam)]}")
+        self.cam_id = camera_id(model, camera)
         self.width, self.height = int(width), int(height)
         self.depth_tol, self.depth_rel_tol = depth_tol, depth_rel_tol
         if model.vis.global_.offwidth < width or model.vis.global_.offheight < height:
