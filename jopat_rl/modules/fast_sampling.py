@@ -17,8 +17,8 @@ denoising steps is computed per step:
   dynamics) are tokenised once, not at every step (:meth:`JointDiT.token_constants`);
 * **per step only**: tokenise the noisy modalities (the kernel = stride Conv3d patchifiers as one
   GEMM, ``gemm=True``), the transformer blocks (``fused=True``: ``addcmul`` for the modulation and
-  the gated residuals), the heads of the *sampled* modalities, and the DDIM update with per-step
-  coefficients precomputed as Python floats. The visibility head runs at the last step only (the
+  the gated residuals), the heads of the *sampled* modalities, and the sampler's own DDIM update
+  (:meth:`DDIMSampler.step`). The visibility head runs at the last step only (the
   only one whose logits are returned).
 
 Standard tools, each optional and measured in ``benchmarks/bench_sampling.py``:
@@ -55,7 +55,6 @@ Examples:
 from __future__ import annotations
 
 import contextlib
-import math
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -101,16 +100,6 @@ class FastSampler:
         self.cuda_graph = cuda_graph
         self.num_steps = sampler.num_inference_steps
         self.clip = dict(sampler.clip_sample)
-        a_t = sampler._alpha_t.detach().double().cpu().tolist()
-        a_p = sampler._alpha_prev.detach().double().cpu().tolist()
-        # x0 = (x - sqrt(1 - a_t) eps) / sqrt(a_t);  x_prev = sqrt(a_p) x0 + sqrt(1 - a_p) eps
-        self._x0_coef = [(1 / math.sqrt(a), -math.sqrt(1 - a) / math.sqrt(a)) for a in a_t]
-        self._prev_coef = [(math.sqrt(p), math.sqrt(1 - p)) for p in a_p]
-        # Unclipped modalities fold both into x_prev = c1 x + c2 eps.
-        self._direct_coef = [
-            (sp / math.sqrt(a), s1p - sp * math.sqrt(1 - a) / math.sqrt(a))
-            for a, (sp, s1p) in zip(a_t, self._prev_coef)
-        ]
         self._step_fn = self._denoise_step
         self._loop_fn = self._loop
         kw = dict(compile_kwargs or {})
@@ -181,16 +170,10 @@ class FastSampler:
             out["visibility"] = model.visibility_head(h["track"])
         return out
 
-    def _ddim(self, m: str, x: torch.Tensor, eps: torch.Tensor, i: int) -> torch.Tensor:
-        eps = eps.to(x.dtype)
-        clip = self.clip.get(m)
-        if clip is None:
-            c1, c2 = self._direct_coef[i]
-            return torch.add(x * c1, eps, alpha=c2)
-        a, bcoef = self._x0_coef[i]
-        x0 = torch.add(x * a, eps, alpha=bcoef).clamp(-clip, clip)
-        p1, p2 = self._prev_coef[i]
-        return torch.add(x0 * p1, eps, alpha=p2)
+    def _ddim(self, m: str, x: torch.Tensor, out: torch.Tensor, i: int) -> torch.Tensor:
+        """The reference DDIM update (:meth:`DDIMSampler.step`), in ``x``'s dtype (fp32 under autocast)."""
+        s = self.model.sampler
+        return s.step(x, out.to(x.dtype), s._alpha_t[i], s._alpha_prev[i], self.clip.get(m))
 
     def _loop(self, cond: torch.Tensor, noise: dict, fixed: dict) -> dict:
         const = self._constants(cond, fixed)
