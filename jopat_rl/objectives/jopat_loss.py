@@ -169,11 +169,11 @@ class JOPATLoss(LossModule):
 
     # --- targets ------------------------------------------------------------------------------
     def _targets(self, td: TensorDictBase, b: int) -> tuple[dict, dict]:
-        """Clean normalised targets ``x0`` and validity masks per modality."""
+        """Clean normalised targets ``x0`` and validity masks per modality (window shapes were
+        checked by :meth:`_check_windows`)."""
         k, model, cfg = self.tensor_keys, self.world_model, self.world_model.cfg
         x0, masks = {}, {}
         action = require(td, k.action_chunk)
-        check_shape(str(k.action_chunk), action, (cfg.action_horizon, cfg.action_dim))
         action_free = _optional_mask(td, k.is_action_free, (b,), action.device, default=False)
         # Action-free samples may hold NaN placeholders; only labelled actions must be finite.
         check_finite(str(k.action_chunk), action[~action_free])
@@ -192,13 +192,11 @@ class JOPATLoss(LossModule):
             masks["latent"] = _optional_mask(td, k.future_mask, (b,), latent.device)
         if cfg.has_track:
             tracks = require(td, k.tracks)
-            check_shape(str(k.tracks), tracks, (cfg.track_horizon, cfg.num_track_points, 2))
             check_finite(str(k.tracks), tracks)
             x0["track"] = model.normalize_tracks(tracks.float())
             masks["track"] = _optional_mask(td, k.track_mask, (b, cfg.track_horizon), tracks.device)
         if cfg.has_visibility:
             vis = require(td, k.visibility)
-            check_shape(str(k.visibility), vis, (cfg.track_horizon, cfg.num_track_points))
             x0["visibility"] = vis.float()
         return x0, masks
 
