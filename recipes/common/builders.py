@@ -128,6 +128,14 @@ def _cache_dir(root: Path, task: str, n: int, steps: int, camera: str, size: int
                    f"_noise{noise:g}_{_CACHE_VERSION}")
 
 
+def _run_scratch(work_dir: str | os.PathLike) -> Path:
+    """A fresh folder for this run's replay-buffer memmaps under ``work_dir/scratch``: runs may share
+    ``work_dir`` (and its track caches), never their buffers."""
+    root = Path(work_dir) / "scratch"
+    root.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f"run-{os.getpid()}-", dir=root))
+
+
 def make_metaworld_data(*, task: str | None, num_demos: int, video_tasks: Sequence[str], videos_per_task: int,
                         steps: int, camera: str, image_size: int, grid_size: int, work_dir: str | os.PathLike,
                         batch_size: int, spec: WindowSpec, seed: int = 0, noise: float = 0.0,
@@ -144,13 +152,11 @@ def make_metaworld_data(*, task: str | None, num_demos: int, video_tasks: Sequen
         groups.append(("demo", task, num_demos, False))
     groups += [("video", t, videos_per_task, True) for t in video_tasks if videos_per_task > 0]
     total_frames = sum(g[2] for g in groups) * steps
-    # replay-buffer memmaps are per run (concurrent runs may share work_dir and its track caches)
-    (work_dir / "scratch").mkdir(parents=True, exist_ok=True)
-    scratch = Path(tempfile.mkdtemp(prefix=f"run-{os.getpid()}-", dir=work_dir / "scratch"))
+    scratch = _run_scratch(work_dir)
     store = FrameStore(max(total_frames, 1), scratch_dir=scratch / "frames")
     parts: dict[str, list] = {"demo": [], "video": []}
     info = {"demo_task": task, "video_tasks": list(video_tasks), "groups": []}
-    demo_actions, successes = [], 0
+    demo_actions = []
     for kind, t, n, action_free in groups:
         t0 = time.perf_counter()
         src = make_metaworld_source(t, n, steps, camera, image_size, seed, noise)
@@ -164,7 +170,6 @@ def make_metaworld_data(*, task: str | None, num_demos: int, video_tasks: Sequen
         ok = sum(bool(e.info.get("success")) for e in eps.values())
         if kind == "demo":
             demo_actions += [e.data[K.ACTION] for e in eps.values()]
-            successes += ok
         info["groups"].append({"kind": kind, "task": t, "episodes": n, "windows": int(samples.batch_size[0]),
                                "expert_successes": ok, "tracks": stats, "seconds": round(time.perf_counter() - t0, 1)})
     def buffer(kind):
@@ -310,7 +315,6 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
     (None: not given). A LeRobot dataset's own action width is used (and a different ``action_dim``
     refused); a video folder has no actions, so its action-free windows need ``action_dim``.
     ``info["action_dim"]`` records the width the windows were built with."""
-    from jopat_rl import keys as K
     from jopat_rl.data.buffers import FrameStore, samples_from_source, window_buffer
     from jopat_rl.data.sources import LeRobotSource, VideoFolderSource
     from jopat_rl.data.track_cache import TrackCache, extract_tracks
@@ -342,8 +346,7 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
     cache = Path(work_dir) / "tracks" / f"{kind}_{name}_{size[0]}px_g{model_cfg.track_grid[0]}_Hp{spec.track_horizon}"
     extract_tracks(src, cache, spec=spec, grid_size=model_cfg.track_grid[0], progress=progress)
     frames = sum(src.load(e).data.batch_size[0] for e in src.episode_ids())
-    (Path(work_dir) / "scratch").mkdir(parents=True, exist_ok=True)
-    scratch = Path(tempfile.mkdtemp(prefix=f"run-{os.getpid()}-", dir=Path(work_dir) / "scratch"))
+    scratch = _run_scratch(work_dir)
     store = FrameStore(frames, scratch_dir=scratch / "frames")
     samples = samples_from_source(src, TrackCache(cache), store, spec, action_dim=action_dim, action_free=action_free)
     rb = window_buffer(samples, store, scratch / "rb", batch_size=batch_size)

@@ -109,8 +109,7 @@ def cfg_model(cfg, data=None, **extra):
 def _stage_model_cfg(cfg, data, model_cfg):
     """The stage's model config with its ``action_dim`` resolved against ``data`` (and its source)."""
     action_dim, source = resolve_action_dim(cfg, data)
-    model_cfg = cfg_model(cfg, data) if model_cfg is None else model_cfg.replace(action_dim=action_dim)
-    return model_cfg, source
+    return (model_cfg or cfg_model(cfg)).replace(action_dim=action_dim), source
 
 
 def _sized(sample, batch_size: int):
