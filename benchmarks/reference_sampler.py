@@ -26,7 +26,7 @@ class ReferenceSampler:
         self.model = model
         s = model.sampler
 
-        def make(clip):
+        def make(clip, prediction_type):
             return DDIMScheduler(
                 num_train_timesteps=s.num_train_timesteps,
                 beta_schedule="squaredcos_cap_v2",
@@ -34,11 +34,11 @@ class ReferenceSampler:
                 clip_sample_range=1.0 if clip is None else float(clip),
                 set_alpha_to_one=True,
                 steps_offset=0,
-                prediction_type=s.prediction_type,
+                prediction_type=prediction_type,
                 timestep_spacing="leading",
             )
 
-        self.schedulers = {m: make(s.clip_sample.get(m)) for m in model.modalities}
+        self.schedulers = {m: make(s.clip_sample.get(m), s.prediction_type_of(m)) for m in model.modalities}
 
     @torch.no_grad()
     def sample(self, cond, fixed=None, noise=None, generator=None) -> dict[str, torch.Tensor]:

@@ -22,7 +22,7 @@ from jopat_rl.config import REMOVED_FIELDS
 NON_ARCHITECTURAL_FIELDS = frozenset(
     {
         "lambda_action", "lambda_latent", "lambda_track", "lambda_visibility", "num_inference_steps",
-        "executed_prefix", "clip_action", "dropout", "encoder_weights", "latent_encoder_path", "text_encoder_path",
+        "executed_prefix", "clip_action", "clip_track", "dropout", "encoder_weights", "latent_encoder_path", "text_encoder_path",
     }
 ) | REMOVED_FIELDS  # fmt: skip
 

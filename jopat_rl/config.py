@@ -31,6 +31,9 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")  # diffusers' names
+DIFFUSED = ("action", "latent", "track")
+TRACK_COORDINATES = ("absolute", "displacement")
 VARIANTS = ("joint", "latent_only", "track_only", "no_visibility", "action_only")
 TASK_CONDITIONING = ("none", "embedding", "text")
 LATENT_ENCODERS = ("pooled_pixels", "sdxl_vae")
@@ -91,8 +94,22 @@ class JOPATConfig:
     beta_schedule: str = "squaredcos_cap_v2"
     num_train_timesteps: int = 100
     num_inference_steps: int = 10
-    prediction_type: str = "epsilon"
+    # What the denoiser predicts, as diffusers names it: "epsilon" (the paper), "sample" (x0) or
+    # "v_prediction"; one name for every modality, or a mapping such as {"track": "sample"} (the
+    # modalities it omits predict epsilon). docs/results.md has the measurements behind tiny()'s.
+    prediction_type: str | dict = "epsilon"
     clip_action: float | None = 1.0  # actions live in [-1, 1] after normalisation
+    # x0 clamp of the diffused track variable at sampling time (None: none, as the paper states).
+    # Out-of-frame points are valid targets, so the range must exceed the frame's [-1, 1].
+    clip_track: float | None = None
+
+    # --- track parametrisation ---------------------------------------------------------------
+    # "absolute" (paper): the diffused variable is x / image_size * 2 - 1. "displacement": it is
+    # the motion from the query point, (x - q) / image_size * 2 * track_displacement_scale, so the
+    # no-motion track (most points of a manipulation video) is the zero of the variable and a
+    # move of image_size / (2 * scale) pixels is 1.
+    track_coordinates: str = "absolute"
+    track_displacement_scale: float = 4.0
 
     # --- loss weights (read by JOPATLoss; optimisation settings live in TrainConfig) ----------
     lambda_action: float = 1.0
@@ -186,13 +203,36 @@ class JOPATConfig:
     def sequence_length(self) -> int:
         return sum(self.num_tokens.values())
 
+    def prediction_type_of(self, modality: str) -> str:
+        """What the denoiser predicts for ``modality`` (``"action"``, ``"latent"`` or ``"track"``)."""
+        if isinstance(self.prediction_type, str):
+            return self.prediction_type
+        return self.prediction_type.get(modality, "epsilon")
+
     # --- validation --------------------------------------------------------------------------
+    def _prediction_type_problems(self):
+        p = self.prediction_type
+        if isinstance(p, str):
+            if p not in PREDICTION_TYPES:
+                yield f"prediction_type={p!r} is not one of {PREDICTION_TYPES} (or a mapping modality -> one of them)"
+            return
+        if not isinstance(p, dict):
+            yield f"prediction_type={p!r} must be one of {PREDICTION_TYPES} or a mapping {{modality: type}}"
+            return
+        for m, name in p.items():
+            if m not in DIFFUSED:
+                yield f"prediction_type[{m!r}]: the diffused modalities are {DIFFUSED}"
+            elif name not in PREDICTION_TYPES:
+                yield f"prediction_type[{m!r}]={name!r} is not one of {PREDICTION_TYPES}"
+
     def __post_init__(self):
         # YAML / JSON give lists; the config is hashable and comparable with tuples.
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if isinstance(v, list):
                 object.__setattr__(self, f.name, tuple(v))
+            elif isinstance(v, dict):  # a mapping from YAML / JSON: a plain dict, compared by value
+                object.__setattr__(self, f.name, dict(v))
         errors = list(self._problems())
         if errors:
             raise ValueError("Invalid JOPATConfig:\n  - " + "\n  - ".join(errors))
@@ -222,8 +262,18 @@ class JOPATConfig:
             yield "task_conditioning='text' needs text_encoder_path, a local Hugging Face model folder"
         if self.beta_schedule != "squaredcos_cap_v2":
             yield f"beta_schedule={self.beta_schedule!r}: only 'squaredcos_cap_v2' is implemented"
-        if self.prediction_type != "epsilon":
-            yield f"prediction_type={self.prediction_type!r}: only 'epsilon' is implemented"
+        yield from self._prediction_type_problems()
+        if self.track_coordinates not in TRACK_COORDINATES:
+            yield f"track_coordinates={self.track_coordinates!r} is not one of {TRACK_COORDINATES}"
+        elif self.track_coordinates == "displacement" and self.track_grid[0] != self.track_grid[1]:
+            yield (f"track_coordinates='displacement' needs a square track_grid (the query grid of "
+                   f"jopat_rl.tracks.grid.query_grid), got {self.track_grid}")
+        if not self.track_displacement_scale > 0:
+            yield f"track_displacement_scale={self.track_displacement_scale} must be > 0"
+        for name in ("clip_action", "clip_track"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0):
+                yield f"{name}={v!r} must be a positive number or None"
         if self.obs_history < 1:
             yield f"obs_history={self.obs_history} must be at least 1"
         if self.hidden_dim % self.num_heads:
@@ -270,4 +320,4 @@ class JOPATConfig:
                 yield f"{name}={getattr(self, name)} must be >= 0"
 
 
-__all__ = ["JOPATConfig", "VARIANTS", "REMOVED_FIELDS"]
+__all__ = ["JOPATConfig", "VARIANTS", "REMOVED_FIELDS", "PREDICTION_TYPES", "TRACK_COORDINATES"]

@@ -226,10 +226,17 @@ def test_gemm_patchifiers_equal_the_conv3d():
             torch.testing.assert_close(mod(x, gemm=True), mod(x), atol=1e-5, rtol=1e-5)
 
 
-def test_fast_sampler_refuses_prediction_types_it_does_not_implement():
-    from jopat_rl.modules import DDIMSampler
-
-    model = _model("action_only")
-    model.sampler = DDIMSampler(100, 10, prediction_type="v_prediction")
-    with pytest.raises(NotImplementedError, match="epsilon"):
-        FastSampler(model)
+@pytest.mark.parametrize("prediction_type", [{"track": "sample", "latent": "v_prediction"}, "v_prediction"])
+def test_per_modality_prediction_types_agree_on_all_three_paths(prediction_type):
+    """Displacement tracks with their own prediction type and x0 clip: the fast path, the reference
+    loop and diffusers' DDIMScheduler (one per modality, configured with that type) agree."""
+    torch.manual_seed(0)
+    cfg = JOPATConfig.tiny(prediction_type=prediction_type, track_coordinates="displacement", clip_track=2.0)
+    model = JOPATWorldModel(cfg).eval()
+    model.load_state_dict(_model("joint").state_dict())
+    px = _pixels()
+    ref = model.predict(px, generator=torch.Generator().manual_seed(3))
+    fast = model.predict(px, generator=torch.Generator().manual_seed(3), fast=True)
+    uwm = ReferenceSampler(model).predict(px, generator=torch.Generator().manual_seed(3))
+    _assert_same(ref, fast)
+    _assert_same(ref, uwm)

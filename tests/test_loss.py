@@ -146,3 +146,37 @@ def test_loss_weights_scale_terms():
     scaled = _loss_and_grads(model, batch)[0]
     torch.testing.assert_close(scaled["loss_track"], 3 * base["loss_track"])
     assert scaled["loss_visibility"].item() == 0.0
+
+
+@pytest.mark.parametrize("prediction_type", ["sample", "v_prediction"])
+def test_loss_regresses_the_target_of_each_prediction_type(prediction_type):
+    """A denoiser that outputs the right target has zero loss: x0 for "sample", and the velocity
+    sqrt(abar) eps - sqrt(1 - abar) x0 (written out here, not taken from diffusers) for "v_prediction"."""
+    cfg = JOPATConfig.tiny(variant="track_only", prediction_type={"track": prediction_type, "action": "sample"})
+    model = JOPATWorldModel(cfg)
+    batch = make_batch(cfg, 3, seed=0)
+    loss = JOPATLoss(model)
+    seen = {}
+    abar = model.sampler.alphas_cumprod
+
+    def oracle(x, timesteps, cond, keep=None):
+        out = {}
+        for m in ("action", "track"):
+            x0 = seen["x0"][m]
+            a = abar[timesteps[m]].view(-1, *([1] * (x0.ndim - 1)))
+            eps = (x[m] - a.sqrt() * x0) / (1 - a).sqrt()
+            kind = cfg.prediction_type_of(m)
+            out[m] = x0 if kind == "sample" else a.sqrt() * eps - (1 - a).sqrt() * x0
+        out["visibility"] = torch.zeros(x["track"].shape[:-1])
+        return out
+
+    targets = loss._targets
+    def spy(td, b):
+        x0, masks = targets(td, b)
+        seen["x0"] = x0
+        return x0, masks
+
+    loss._targets = spy
+    model.denoise = oracle
+    out = loss(batch)
+    assert out["loss_action"] < 1e-9 and out["loss_track"] < 1e-9

@@ -53,6 +53,54 @@ def test_track_branch_shapes_paper():
     assert VisibilityHead(cfg)(tok).shape == (3, 19, 625)
 
 
+def test_track_head_inverts_the_patchifier_layout():
+    """The round trip tracks -> TrackPatchifier -> TrackHead is the identity when the head's linear
+    map is the pseudo-inverse of the Conv3d's: the head un-patchifies in the patchifier's order,
+    drops exactly the replicated padding step and puts x/y back in their channels."""
+    cfg = JOPATConfig.tiny()  # 100-d patches (2 x 2 x 5 x 5) in a 128-d token
+    torch.manual_seed(0)
+    patchifier, head = TrackPatchifier(cfg), TrackHead(cfg)
+    w = patchifier.conv.weight.reshape(cfg.hidden_dim, -1)  # [D, 2*pt*ph*pw]
+    with torch.no_grad():
+        patchifier.conv.bias.zero_()
+        head.linear.weight.copy_(torch.linalg.pinv(w))
+        head.linear.bias.zero_()
+    tracks = torch.randn(2, cfg.track_horizon, cfg.num_track_points, 2)
+    torch.testing.assert_close(head(patchifier(tracks)), tracks, atol=1e-4, rtol=1e-4)
+
+
+def test_displacement_tracks_are_zero_at_rest_and_round_trip():
+    from jopat_rl.tracks.grid import query_grid
+
+    cfg = JOPATConfig.tiny(track_coordinates="displacement", track_displacement_scale=4.0)
+    model = JOPATWorldModel(cfg)
+    q = query_grid(64, 64, 10)
+    still = q.expand(3, cfg.track_horizon, -1, -1)
+    assert model.normalize_tracks(still).abs().max() == 0  # no motion is the zero of the variable
+    moved = still + torch.tensor([8.0, -4.0])  # 8 px = image_size / (2 * scale) -> 1
+    torch.testing.assert_close(model.normalize_tracks(moved)[0, 0, 0], torch.tensor([1.0, -0.5]))
+    torch.testing.assert_close(model.denormalize_tracks(model.normalize_tracks(moved)), moved)
+    absolute = JOPATWorldModel(JOPATConfig.tiny())
+    torch.testing.assert_close(absolute.denormalize_tracks(absolute.normalize_tracks(moved)), moved)
+    assert "track_queries" not in model.state_dict()  # derived from the config, not saved
+
+
+def test_new_diffusion_fields_are_validated():
+    with pytest.raises(ValueError, match=r"prediction_type\['track'\]='x0'"):
+        JOPATConfig.tiny(prediction_type={"track": "x0"})
+    with pytest.raises(ValueError, match="diffused modalities"):
+        JOPATConfig.tiny(prediction_type={"visibility": "sample"})
+    with pytest.raises(ValueError, match="track_coordinates"):
+        JOPATConfig.tiny(track_coordinates="polar")
+    with pytest.raises(ValueError, match="square track_grid"):
+        JOPATConfig.tiny(track_coordinates="displacement", track_grid=(10, 5), track_patch=(2, 5, 5))
+    with pytest.raises(ValueError, match="clip_track"):
+        JOPATConfig.tiny(clip_track=-1.0)
+    cfg = JOPATConfig.tiny(prediction_type={"track": "sample"})
+    assert [cfg.prediction_type_of(m) for m in ("action", "latent", "track")] == ["epsilon", "epsilon", "sample"]
+    assert JOPATConfig.from_dict(cfg.to_dict()) == cfg
+
+
 def test_visibility_is_never_an_input():
     cfg = JOPATConfig.tiny()
     patchifier = TrackPatchifier(cfg)

@@ -36,7 +36,7 @@ import torch
 from diffusers import DDIMScheduler
 from torch import nn
 
-PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
+from jopat_rl.config import PREDICTION_TYPES
 
 
 def make_scheduler(
@@ -64,7 +64,9 @@ class DDIMSampler(nn.Module):
         clip_sample: per-modality clamp of the predicted clean sample, e.g. ``{"action": 1.0}``;
             modalities not listed are not clipped (as diffusers with ``clip_sample=False``).
         prediction_type: what the network predicts, as diffusers names it (``"epsilon"``,
-            ``"sample"`` or ``"v_prediction"``).
+            ``"sample"`` or ``"v_prediction"``): one name for every modality, or a mapping
+            ``{modality: name}`` whose missing modalities predict ``"epsilon"``.
+            :meth:`training_target` gives the matching regression target.
     """
 
     def __init__(
@@ -72,22 +74,26 @@ class DDIMSampler(nn.Module):
         num_train_timesteps: int = 100,
         num_inference_steps: int = 10,
         clip_sample: Mapping[str, float | None] | None = None,
-        prediction_type: str = "epsilon",
+        prediction_type: str | Mapping[str, str] = "epsilon",
     ):
         super().__init__()
         if not 1 <= num_inference_steps <= num_train_timesteps:
             raise ValueError(
                 f"num_inference_steps={num_inference_steps} must lie in [1, num_train_timesteps={num_train_timesteps}]"
             )
-        if prediction_type not in PREDICTION_TYPES:
-            raise ValueError(f"prediction_type={prediction_type!r} is not one of {PREDICTION_TYPES}")
+        per_modality = dict(prediction_type) if isinstance(prediction_type, Mapping) else {}
+        default = "epsilon" if per_modality else prediction_type
+        for name in (default, *per_modality.values()):
+            if name not in PREDICTION_TYPES:
+                raise ValueError(f"prediction_type={prediction_type!r}: {name!r} is not one of {PREDICTION_TYPES}")
         self.num_train_timesteps = num_train_timesteps
         self.num_inference_steps = num_inference_steps
-        self.prediction_type = prediction_type
+        self.prediction_type = default  # of every modality not in prediction_types
+        self.prediction_types = per_modality
         self.clip_sample = {k: v for k, v in (clip_sample or {}).items() if v is not None}
         # Training side (add_noise) goes through the scheduler itself; clipping is per modality
         # in `step`, so the scheduler is built unclipped.
-        self.scheduler = make_scheduler(num_train_timesteps, prediction_type)
+        self.scheduler = make_scheduler(num_train_timesteps, default)
         self.scheduler.set_timesteps(num_inference_steps)
         alphas_cumprod = self.scheduler.alphas_cumprod.clone()
         timesteps = self.scheduler.timesteps.clone()
@@ -110,6 +116,21 @@ class DDIMSampler(nn.Module):
         """``sqrt(abar_t) x0 + sqrt(1 - abar_t) eps``, one timestep per batch element (diffusers)."""
         return self.scheduler.add_noise(x0, noise, timesteps)
 
+    def prediction_type_of(self, modality: str) -> str:
+        """What the network predicts for ``modality``."""
+        return self.prediction_types.get(modality, self.prediction_type)
+
+    def training_target(self, modality: str, x0: torch.Tensor, noise: torch.Tensor,
+                        timesteps: torch.Tensor) -> torch.Tensor:
+        """The regression target of ``modality``: ``noise`` (epsilon), ``x0`` (sample) or diffusers'
+        velocity ``sqrt(abar_t) eps - sqrt(1 - abar_t) x0`` (v_prediction)."""
+        kind = self.prediction_type_of(modality)
+        if kind == "epsilon":
+            return noise
+        if kind == "sample":
+            return x0
+        return self.scheduler.get_velocity(x0, noise, timesteps)
+
     # --- sampling side --------------------------------------------------------------------
     def step(
         self,
@@ -118,13 +139,18 @@ class DDIMSampler(nn.Module):
         alpha_t: torch.Tensor,
         alpha_prev: torch.Tensor,
         clip: float | None = None,
+        prediction_type: str | None = None,
     ) -> torch.Tensor:
-        """``DDIMScheduler.step`` with eta=0, given the cumulative alphas of both ends as tensors."""
+        """``DDIMScheduler.step`` with eta=0, given the cumulative alphas of both ends as tensors.
+
+        ``prediction_type`` defaults to the sampler's default (:meth:`prediction_type_of` gives a
+        modality's)."""
         beta_t = 1 - alpha_t
-        if self.prediction_type == "epsilon":
+        kind = prediction_type or self.prediction_type
+        if kind == "epsilon":
             x0 = (x_t - beta_t.sqrt() * model_output) / alpha_t.sqrt()
             eps = model_output
-        elif self.prediction_type == "sample":
+        elif kind == "sample":
             x0 = model_output
             eps = (x_t - alpha_t.sqrt() * x0) / beta_t.sqrt()
         else:  # v_prediction
@@ -171,7 +197,8 @@ class DDIMSampler(nn.Module):
             timesteps.update({k: zeros for k in fixed})
             out = denoise_fn({**x, **fixed}, timesteps)
             a_t, a_prev = self._alpha_t[i], self._alpha_prev[i]
-            x = {k: self.step(v, out[k], a_t, a_prev, self.clip_sample.get(k)) for k, v in x.items()}
+            x = {k: self.step(v, out[k], a_t, a_prev, self.clip_sample.get(k), self.prediction_type_of(k))
+                 for k, v in x.items()}
             extra = {k: v for k, v in out.items() if k not in x and k not in fixed}
         return {**x, **fixed, **extra}
 

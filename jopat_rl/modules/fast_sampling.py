@@ -90,8 +90,6 @@ class FastSampler:
         if compile not in COMPILE_SCOPES:
             raise ValueError(f"compile={compile!r} is not one of {COMPILE_SCOPES}")
         sampler = model.sampler
-        if sampler.prediction_type != "epsilon":
-            raise NotImplementedError(f"FastSampler implements epsilon prediction, not {sampler.prediction_type!r}")
         self.model = model
         self.cfg = model.cfg
         self.compile = compile
@@ -173,7 +171,7 @@ class FastSampler:
     def _ddim(self, m: str, x: torch.Tensor, out: torch.Tensor, i: int) -> torch.Tensor:
         """The reference DDIM update (:meth:`DDIMSampler.step`), in ``x``'s dtype (fp32 under autocast)."""
         s = self.model.sampler
-        return s.step(x, out.to(x.dtype), s._alpha_t[i], s._alpha_prev[i], self.clip.get(m))
+        return s.step(x, out.to(x.dtype), s._alpha_t[i], s._alpha_prev[i], self.clip.get(m), s.prediction_type_of(m))
 
     def _loop(self, cond: torch.Tensor, noise: dict, fixed: dict) -> dict:
         const = self._constants(cond, fixed)

@@ -7,7 +7,10 @@ modality       shape                          normalisation
 =============  ============================  ============================================
 ``action``     ``[B, K, A]``                  min/max -> [-1, 1] (:class:`Normalizer`)
 ``latent``     ``[B, 2, C, h, w]``            frozen target encoder (VAE scaling factor)
-``track``      ``[B, H_p, N, 2]``             pixels -> ``x / image_size * 2 - 1``
+``track``      ``[B, H_p, N, 2]``             pixels -> ``x / image_size * 2 - 1`` (paper), or
+                                             the displacement from the query point
+                                             ``(x - q) / image_size * 2 * scale``
+                                             (``track_coordinates="displacement"``)
 =============  ============================  ============================================
 
 plus the visibility logits ``[B, H_p, N]``, an output of the track tokens only.
@@ -37,10 +40,18 @@ from jopat_rl.modules.latent_encoder import LatentHead, LatentPatchifier, make_l
 from jopat_rl.modules.normalizer import Normalizer
 from jopat_rl.modules.observation_encoder import ObservationEncoder
 from jopat_rl.modules.track_patchifier import TrackHead, TrackPatchifier, VisibilityHead
+from jopat_rl.tracks.grid import query_grid
 from jopat_rl.validation import check_shape, check_uint8
 
 # State-dict prefix of the frozen target encoder: its weights live in their own folder, never in checkpoints.
 FROZEN_PREFIX = "target_encoder."
+
+
+def make_sampler(cfg: JOPATConfig) -> DDIMSampler:
+    """The config's DDIM sampler: its steps, per-modality prediction types and x0 clips."""
+    return DDIMSampler(cfg.num_train_timesteps, cfg.num_inference_steps,
+                       clip_sample={"action": cfg.clip_action, "track": cfg.clip_track},
+                       prediction_type=cfg.prediction_type)
 
 
 class JOPATWorldModel(nn.Module):
@@ -64,15 +75,14 @@ class JOPATWorldModel(nn.Module):
         if cfg.has_track:
             self.track_in = TrackPatchifier(cfg)
             self.track_head = TrackHead(cfg)
+            if cfg.track_coordinates == "displacement":
+                # The data's query grid, derived from the config, so not saved in checkpoints.
+                queries = query_grid(cfg.image_size, cfg.image_size, cfg.track_grid[0])
+                self.register_buffer("track_queries", queries, persistent=False)
         if cfg.has_visibility:
             self.visibility_head = VisibilityHead(cfg)
         self.dit = JointDiT(cfg)
-        self.sampler = DDIMSampler(
-            cfg.num_train_timesteps,
-            cfg.num_inference_steps,
-            clip_sample={"action": cfg.clip_action},
-            prediction_type=cfg.prediction_type,
-        )
+        self.sampler = make_sampler(cfg)
 
     # --- shapes ----------------------------------------------------------------------------
     @property
@@ -121,10 +131,18 @@ class JOPATWorldModel(nn.Module):
         return z.view(b, cfg.latent_frames, *z.shape[1:])
 
     def normalize_tracks(self, tracks_px: torch.Tensor) -> torch.Tensor:
-        return tracks_px / self.cfg.image_size * 2 - 1
+        """Pixel tracks ``[..., H_p, N, 2]`` -> the diffused track variable (``cfg.track_coordinates``)."""
+        cfg = self.cfg
+        if cfg.track_coordinates == "displacement":
+            return (tracks_px - self.track_queries) / cfg.image_size * (2 * cfg.track_displacement_scale)
+        return tracks_px / cfg.image_size * 2 - 1
 
     def denormalize_tracks(self, tracks: torch.Tensor) -> torch.Tensor:
-        return (tracks + 1) / 2 * self.cfg.image_size
+        """The inverse of :meth:`normalize_tracks`: pixels."""
+        cfg = self.cfg
+        if cfg.track_coordinates == "displacement":
+            return tracks / (2 * cfg.track_displacement_scale) * cfg.image_size + self.track_queries
+        return (tracks + 1) / 2 * cfg.image_size
 
     # --- denoiser -------------------------------------------------------------------------------
     def denoise(
@@ -196,6 +214,23 @@ class JOPATWorldModel(nn.Module):
         if "track" in out:
             out["track"] = self.denormalize_tracks(out["track"])
         return out
+
+    def with_sampling(self, **changes) -> JOPATWorldModel:
+        """This model with other sampling settings (``num_inference_steps``, ``clip_action``,
+        ``clip_track``), sharing its weights; ``self`` when nothing changes."""
+        allowed = {"num_inference_steps", "clip_action", "clip_track"}
+        if set(changes) - allowed:
+            raise ValueError(f"with_sampling changes only {sorted(allowed)}, got {sorted(set(changes) - allowed)}")
+        if all(getattr(self.cfg, k) == v for k, v in changes.items()):
+            return self
+        import copy
+
+        other = copy.copy(self)  # a shallow copy: the same submodules, parameters and buffers
+        other._modules = dict(self._modules)
+        other.__dict__.pop("_fast_samplers", None)  # built for the old settings
+        other.cfg = self.cfg.replace(**changes)
+        other.sampler = make_sampler(other.cfg).to(self.action_head.weight.device)
+        return other
 
     # --- persistence ------------------------------------------------------------------------------
     def trainable_state_dict(self) -> dict[str, torch.Tensor]:

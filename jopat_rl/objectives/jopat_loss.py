@@ -1,8 +1,11 @@
 """JOPATLoss: the joint denoising objective of section 3.3 as a TorchRL ``LossModule``.
 
 For each modality ``m`` present in the variant an independent ``tau_m`` is drawn per
-sample, ``x_tau = sqrt(abar) x_0 + sqrt(1 - abar) eps`` is formed, and the epsilon-MSE is
-taken on actions, visual latents and track coordinates; visibility logits get a BCE. The
+sample, ``x_tau = sqrt(abar) x_0 + sqrt(1 - abar) eps`` is formed, and the MSE against the
+modality's target is taken on actions, visual latents and track coordinates: ``eps`` for the
+paper's epsilon prediction, or ``x_0`` / diffusers' velocity when ``JOPATConfig.prediction_type``
+says so for that modality (:meth:`~jopat_rl.modules.DDIMSampler.training_target`); visibility
+logits get a BCE. The
 returned terms are already weighted by the config's lambdas, so the training loss is the sum
 of the ``loss_*`` entries (TorchRL convention).
 
@@ -76,7 +79,7 @@ def _optional_mask(td: TensorDictBase, key: NestedKey, shape: tuple, device, def
 
 
 class JOPATLoss(LossModule):
-    """Joint epsilon-MSE (actions, latents, tracks) + visibility BCE, with action-free masking.
+    """Joint denoising MSE (actions, latents, tracks) + visibility BCE, with action-free masking.
 
     Args:
         world_model: the :class:`~jopat_rl.modules.JOPATWorldModel` to train.
@@ -216,7 +219,7 @@ class JOPATLoss(LossModule):
         sampler = model.sampler
         device = cond.device
 
-        noisy, noise, timesteps = {}, {}, {}
+        noisy, target, timesteps = {}, {}, {}
         for m in model.modalities:
             t = sampler.sample_timesteps(b, device=device)
             eps = torch.randn_like(x0[m])
@@ -224,7 +227,7 @@ class JOPATLoss(LossModule):
                 # L_V: the action branch sees pure noise at the last timestep.
                 t = torch.where(action_free, torch.full_like(t, sampler.num_train_timesteps - 1), t)
             noisy[m] = sampler.add_noise(x0[m], eps, t)
-            noise[m], timesteps[m] = eps, t
+            target[m], timesteps[m] = sampler.training_target(m, x0[m], eps, t), t
         keep = {"action": ~action_free} if action_free.any() else None
         pred = model.denoise(noisy, timesteps, cond, keep=keep)
 
@@ -232,7 +235,7 @@ class JOPATLoss(LossModule):
         out = {}
         for m, name in (("action", "loss_action"), ("latent", "loss_latent"), ("track", "loss_track")):
             if m in pred:
-                err = (pred[m] - noise[m]).pow(2)
+                err = (pred[m] - target[m]).pow(2)
                 out[name] = w[m] * masked_mean(err, masks[m])
         if "visibility" in pred:
             logits = pred["visibility"]
