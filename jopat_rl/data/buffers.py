@@ -87,12 +87,13 @@ class GatherFrames(Transform):
 
 def samples_from_source(source, cache, store: FrameStore, spec: WindowSpec, *,
                         action_dim: int, action_free: bool | None = None, episodes=None,
-                        on_short: str = "skip") -> TensorDict:
+                        on_short: str = "skip", task_index: int | None = None) -> TensorDict:
     """Window samples (index mode) of every episode of ``source`` with tracks from ``cache``.
 
     ``cache`` is a :class:`~jopat_rl.data.track_cache.TrackCache` (``None``: no track keys, for tests
     of the action/frame path). ``action_free=True`` drops actions even if the source has them.
-    Episodes shorter than a window are skipped with a logged warning. ``spec`` is the model's
+    Episodes shorter than a window are skipped with a logged warning. ``task_index`` (the source's
+    task in ``JOPATConfig.task_names``) is stored on every sample. ``spec`` is the model's
     windows, :meth:`WindowSpec.from_config(model_cfg) <jopat_rl.data.windows.WindowSpec.from_config>`.
     """
     out = []
@@ -107,7 +108,7 @@ def samples_from_source(source, cache, store: FrameStore, spec: WindowSpec, *,
         tr = cache.read(e)["windows"] if cache is not None else None
         start = store.add(data[K.PIXELS])
         s = build_window_samples(data, tr, spec, action_dim=action_dim, frames="index", frame_offset=start,
-                                 episode_id=e, on_short=on_short)
+                                 episode_id=e, on_short=on_short, task_index=task_index)
         if s is not None:
             out.append(s.to_tensordict() if hasattr(s, "to_tensordict") else s)
     if not out:

@@ -182,7 +182,8 @@ def compute_window_tracks(frames, tracker: Callable, queries: torch.Tensor, spec
 def build_window_samples(episode: TensorDict, window_tracks: TensorDict | None, spec: WindowSpec,
                          *, action_dim: int | None = None, frames: str = "pixels", frame_offset: int = 0,
                          episode_id: int | str = "?", on_short: str = "raise",
-                         pixels_key: str = K.PIXELS, action_key: str = K.ACTION) -> TensorDict | None:
+                         pixels_key: str = K.PIXELS, action_key: str = K.ACTION,
+                         task_index: int | None = None) -> TensorDict | None:
     """Assemble the training samples of one episode (keys of :mod:`jopat_rl.keys`).
 
     Args:
@@ -195,6 +196,8 @@ def build_window_samples(episode: TensorDict, window_tracks: TensorDict | None, 
             ``pixels_history_index``/``future_pixels_index`` (+ ``frame_offset``) for a frame store
             (see :mod:`jopat_rl.data.buffers`).
         on_short: ``"raise"`` (:class:`ShortEpisodeError`) or ``"skip"`` (log, return ``None``).
+        task_index: the episode's index into ``JOPATConfig.task_names``, stored as ``task_index``
+            (long) on every sample for a task-conditioned model; ``None`` stores nothing.
 
     Example:
         >>> import torch
@@ -224,6 +227,8 @@ def build_window_samples(episode: TensorDict, window_tracks: TensorDict | None, 
     out = {K.FUTURE_MASK: idx["future_mask"], K.ACTION_MASK: idx["action_mask"] & has_action,
            K.IS_ACTION_FREE: torch.full((n,), not has_action), "step": idx["step"],
            "episode": torch.full((n,), int(episode_id) if str(episode_id).isdigit() else -1)}
+    if task_index is not None:
+        out[K.TASK_INDEX] = torch.full((n,), int(task_index), dtype=torch.long)
     if frames == "pixels":
         out[K.PIXELS_HISTORY] = px[idx["history_index"]]
         out[K.FUTURE_PIXELS] = px[idx["future_index"]]

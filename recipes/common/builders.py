@@ -136,26 +136,33 @@ def _run_scratch(work_dir: str | os.PathLike) -> Path:
     return Path(tempfile.mkdtemp(prefix=f"run-{os.getpid()}-", dir=root))
 
 
-def make_metaworld_data(*, task: str | None, num_demos: int, video_tasks: Sequence[str], videos_per_task: int,
-                        steps: int, camera: str, image_size: int, grid_size: int, work_dir: str | os.PathLike,
-                        batch_size: int, spec: WindowSpec, seed: int = 0, noise: float = 0.0,
-                        progress: bool = True) -> MetaWorldData:
-    """Collect, track (ground truth) and buffer demonstrations of ``task`` and action-free videos
-    of ``video_tasks``, cut into the windows of ``spec`` (``WindowSpec.from_config(model_cfg)``).
+def make_metaworld_data(*, task: str | Sequence[str] | None, num_demos: int, video_tasks: Sequence[str],
+                        videos_per_task: int, steps: int, camera: str, image_size: int, grid_size: int,
+                        work_dir: str | os.PathLike, batch_size: int, spec: WindowSpec, seed: int = 0,
+                        noise: float = 0.0, progress: bool = True,
+                        task_names: Sequence[str] | None = None) -> MetaWorldData:
+    """Collect, track (ground truth) and buffer ``num_demos`` demonstrations of each task in ``task``
+    (one name or several, for a multi-task model) and action-free videos of ``video_tasks``, cut into
+    the windows of ``spec`` (``WindowSpec.from_config(model_cfg)``). With ``task_names`` (the model's
+    ``JOPATConfig.task_names``) every sample carries the ``task_index`` of its task, demo or video.
     Track caches under ``work_dir/tracks`` are reused by later runs."""
     from jopat_rl.data.buffers import FrameStore, samples_from_source, window_buffer
     from jopat_rl.data.track_cache import TrackCache, extract_tracks
 
     work_dir = Path(work_dir)
-    groups = []
-    if task and num_demos > 0:
-        groups.append(("demo", task, num_demos, False))
+    demo_tasks = [task] if isinstance(task, str) else list(task or [])
+    groups = [("demo", t, num_demos, False) for t in demo_tasks if num_demos > 0]
     groups += [("video", t, videos_per_task, True) for t in video_tasks if videos_per_task > 0]
+    index = None if task_names is None else {name: i for i, name in enumerate(task_names)}
+    unknown = [] if index is None else sorted({g[1] for g in groups} - set(index))
+    if unknown:
+        raise ValueError(f"model.task_names {list(task_names)} lacks the data's tasks {unknown}")
     total_frames = sum(g[2] for g in groups) * steps
     scratch = _run_scratch(work_dir)
     store = FrameStore(max(total_frames, 1), scratch_dir=scratch / "frames")
     parts: dict[str, list] = {"demo": [], "video": []}
-    info = {"demo_task": task, "video_tasks": list(video_tasks), "groups": []}
+    info = {"demo_task": task if isinstance(task, str) else demo_tasks, "video_tasks": list(video_tasks),
+            "groups": []}
     demo_actions = []
     for kind, t, n, action_free in groups:
         t0 = time.perf_counter()
@@ -163,7 +170,7 @@ def make_metaworld_data(*, task: str | None, num_demos: int, video_tasks: Sequen
         cache = _cache_dir(work_dir / "tracks", t, n, steps, camera, image_size, grid_size, seed, noise, spec)
         stats = extract_tracks(src, cache, spec=spec, grid_size=grid_size, progress=progress)
         samples = samples_from_source(src, TrackCache(cache), store, spec, action_dim=src.action_dim(),
-                                      action_free=action_free)
+                                      action_free=action_free, task_index=None if index is None else index[t])
         src.close()
         parts[kind].append(samples)
         eps = src.episodes
@@ -220,7 +227,8 @@ def make_model(model_cfg: JOPATConfig, init_from: str | os.PathLike | None = Non
 
 def make_eval_env_factory(model_cfg: JOPATConfig, camera: str, max_steps: int, pixels: bool = True):
     """``factory(task=..., seed=...)`` for :func:`~jopat_rl.evaluation.evaluate`: ``MetaWorldEnv`` with its
-    defaults (the training frames' camera convention) at the model's resolution, with the policy transforms."""
+    defaults (the training frames' camera convention) at the model's resolution, with the policy transforms
+    (and, for a task-conditioned model, the task's ``task_index``)."""
     from torchrl.envs import TransformedEnv
 
     from jopat_rl.envs.metaworld import MetaWorldEnv
@@ -230,7 +238,7 @@ def make_eval_env_factory(model_cfg: JOPATConfig, camera: str, max_steps: int, p
         if not pixels:
             return MetaWorldEnv(task, seed=seed, max_steps=max_steps, pixels=False)
         env = MetaWorldEnv(task, seed=seed, camera=camera, image_size=model_cfg.image_size, max_steps=max_steps)
-        return TransformedEnv(env, make_policy_transforms(model_cfg))
+        return TransformedEnv(env, make_policy_transforms(model_cfg, task=task))
 
     return factory
 

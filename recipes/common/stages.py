@@ -40,12 +40,14 @@ def make_data(cfg, *, demos: bool = True, videos: bool = True, batch_size: int, 
                                              action_dim=user_action_dim(cfg))
     model_cfg = cfg_model(cfg)
     with timeit("data"):
+        task = d.task if isinstance(d.task, str) or d.task is None else list(d.task)
         return builders.make_metaworld_data(
-            task=d.task if demos else None, num_demos=d.num_demos if demos else 0,
+            task=task if demos else None, num_demos=d.num_demos if demos else 0,
             video_tasks=list(d.video_tasks) if videos else [], videos_per_task=d.videos_per_task if videos else 0,
             steps=d.steps, camera=d.camera, image_size=model_cfg.image_size, grid_size=model_cfg.track_grid[0],
             work_dir=cfg.work_dir, batch_size=batch_size, spec=WindowSpec.from_config(model_cfg), seed=d.seed,
-            noise=d.noise, progress=progress)
+            noise=d.noise, progress=progress,
+            task_names=list(model_cfg.task_names) if model_cfg.task_conditioning != "none" else None)
 
 
 def user_action_dim(cfg) -> int | None:
