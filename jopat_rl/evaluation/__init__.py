@@ -2,15 +2,21 @@
 
 * :mod:`.loop`     :func:`evaluate`, complete episodes through a TorchRL collector;
 * :mod:`.results`  :class:`TaskResult`, :class:`EvalReport`, :func:`wilson_interval`;
-* :mod:`.tables`   :func:`suite_table` (the paper's Table 1).
+* :mod:`.tables`   :func:`suite_table` (the paper's Table 1);
+* :mod:`.paired`   :func:`first_episodes`, one episode per env seed, so policies pair episode by episode;
+* :mod:`.statistics` hierarchical bootstrap over training seeds and episodes, paired differences,
+  the smallest detectable difference.
 
 The fault wrapper lives with the envs (:class:`jopat_rl.envs.fault_guard.FaultGuard`) and the
 video writer with the loggers (:class:`jopat_rl.loggers.MP4Logger`).
 """
 
 from jopat_rl.evaluation.loop import episode_stats, evaluate
+from jopat_rl.evaluation.paired import EpisodeOutcome, first_episodes
 from jopat_rl.evaluation.results import EvalReport, TaskResult, wilson_interval
+from jopat_rl.evaluation.statistics import bootstrap_mean, minimum_detectable_difference, paired_difference
 from jopat_rl.evaluation.tables import TABLE1_COLUMNS, suite_table
 
 __all__ = ["evaluate", "episode_stats", "EvalReport", "TaskResult", "wilson_interval", "TABLE1_COLUMNS",
-           "suite_table"]
+           "suite_table", "first_episodes", "EpisodeOutcome", "bootstrap_mean", "paired_difference",
+           "minimum_detectable_difference"]
