@@ -64,8 +64,9 @@ CASES = [
     ("evaluate", [], "checkpoint: is required (???)"),
     ("evaluate", ["checkpoint=/no/such.pt"], "checkpoint: '/no/such.pt' does not exist"),
     ("evaluate", ["checkpoint=/no/such.pt", "env.kind=gym"], "env.kind: expected one of"),
-    ("ablate", ["variants=[joint,bogus]"], "variants: expected a non-empty list"),
-    ("ablate", ["arms=[warm]"], "arms: expected a non-empty list"),
+    ("ablate", ["arms.joint.variant=bogus"], "arms.joint.variant: expected one of"),
+    ("ablate", ["reference_arm=warm"], "reference_arm: 'warm' is not one of the arms"),
+    ("ablate", ["eval.first_seed=0"], "must be held out"),
 ]
 
 

@@ -92,8 +92,16 @@ def test_ablate_smoke(tmp_path):
 
     cfg = _cfg("ablate", [f"run_dir={tmp_path}/run", f"work_dir={tmp_path}/cache"])
     out = main.run(cfg)
-    assert {"joint", "action_only", "scripted expert", "random"} <= set(out["results"])
-    assert "Average SR" in (tmp_path / "run" / "ablation_table.md").read_text()
+    assert set(out["arms"]) == {"joint", "action_only", "joint_pretrained"}
+    assert set(out["baselines"]) == {"expert", "random"} and set(out["differences"]) == {"action_only",
+                                                                                          "joint_pretrained"}
+    table = (tmp_path / "run" / "table.md").read_text()
+    assert "| Task | joint | action_only | joint_pretrained | expert | random |" in table and "Average SR" in table
+    # resumable: a second run finds every episode on disk and plays none
+    episodes = tmp_path / "run" / "joint" / "seed0" / "episodes" / "reach-v3.json"
+    before = episodes.stat().st_mtime_ns
+    main.run(cfg)
+    assert episodes.stat().st_mtime_ns == before
 
 
 @pytest.mark.slow

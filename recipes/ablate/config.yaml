@@ -1,37 +1,52 @@
-# Ablation under one data and compute budget (paper Table 3 / Table 6 spirit):
-# every variant gets the same demos, the same action-free videos, the same pretraining and
-# finetuning steps and batch sizes, and the same held-out evaluation seeds.
-#   python -m recipes.ablate.main                                    # the five variants
-#   python -m recipes.ablate.main variants=[joint] arms=[scratch,pretrained] data.num_demos=10   # pretrain vs scratch
+# The multi-task Meta-World benchmark (paper Table 3 layout): one task-conditioned model per arm and
+# training seed, every arm under the same data and compute budget (docs/recipes.md, docs/results.md).
+#   python -m recipes.ablate.main                       # the whole benchmark (hours on 2 CPU cores)
+#   python -m recipes.ablate.main seeds=[0]             # one training seed per arm
+#   python -m recipes.ablate.main --smoke               # the pipeline in about a minute
+# Resumable: training resumes from its checkpoints and every evaluated chunk of episodes is written
+# atomically, so the same command continues a killed run. Several processes running the same command
+# share the work: each (arm, seed) is claimed with a lock file.
 run_dir: runs/ablate
 work_dir: runs/cache
-seed: 0
-logger: csv
+seed: 0                       # unused: each arm trains once per entry of `seeds`
+seeds: [0, 1, 2]              # training seeds
+logger: none
 num_threads: 1
 progress: false
 
-variants: [joint, latent_only, track_only, no_visibility, action_only]
-arms: [pretrained]            # pretrained: video pretraining then finetuning; scratch: finetuning only
-# action_only has no future-state branch, so video pretraining cannot train anything in it: it
-# runs as "scratch" with the same finetuning budget (noted in the table).
+# name -> JOPAT variant, and whether it is pretrained on the action-free videos before finetuning.
+# Every arm but joint_pretrained trains from scratch on the demonstrations alone (the same data
+# and steps for all, action_only included); joint_pretrained vs joint is "video-pretrained vs scratch".
+arms:
+  joint: {variant: joint, pretrained: false}
+  latent_only: {variant: latent_only, pretrained: false}
+  track_only: {variant: track_only, pretrained: false}
+  no_visibility: {variant: no_visibility, pretrained: false}
+  action_only: {variant: action_only, pretrained: false}
+  joint_pretrained: {variant: joint, pretrained: true}
+reference_arm: joint          # the paired differences are reference_arm minus every other arm
 
 model:
   preset: tiny
-  action_dim: null            # null: from the data's actions (Meta-World: 4); a value is checked against the data
+  action_dim: null            # null: from the data's actions (Meta-World: 4)
+  task_conditioning: embedding
+  task_names: []              # empty: data.task + data.video_tasks, in that order
 
 data:
   kind: metaworld
-  task: button-press-topdown-v3
-  num_demos: 40
-  video_tasks: [button-press-topdown-wall-v3, button-press-v3, reach-v3]
-  videos_per_task: 8
+  # 6 tasks; drawer-close, window-close, plate-slide and handle-press move objects by contact, and the
+  # gripper occludes the button in button-press-topdown. The scripted expert solves each in 100 steps.
+  task: [reach-v3, button-press-topdown-v3, drawer-close-v3, window-close-v3, plate-slide-v3, handle-press-v3]
+  num_demos: 5                # per task
+  video_tasks: [button-press-v3, drawer-open-v3, window-open-v3, door-close-v3, coffee-button-v3, faucet-open-v3]
+  videos_per_task: 6          # action-free, for joint_pretrained
   steps: 100
   camera: corner
   noise: 0.0
-  seed: 0
+  seed: 0                     # demo layouts: MT1(task, seed=0); evaluation uses other seeds
 
 pretrain:
-  steps: 200
+  steps: 300
   batch_size: 16
   lr: 1.0e-3
   weight_decay: 1.0e-6
@@ -42,11 +57,11 @@ pretrain:
   grad_clip: 1.0
   ema_decay: 0.999
   log_every: 10
-  ckpt_every: 0
+  ckpt_every: 100
   keep_last: 1
 
 finetune:
-  steps: 600
+  steps: 800
   batch_size: 16
   demo_fraction: 1.0
   use_ema: true
@@ -59,17 +74,19 @@ finetune:
   grad_clip: 1.0
   ema_decay: 0.995
   log_every: 10
-  ckpt_every: 0
+  ckpt_every: 100
   keep_last: 1
 
 eval:
-  seeds: [100, 101]
-  episodes: 10
+  episodes: 30                # per task, training seed and arm
+  first_seed: 1000            # episode i of every task is env seed first_seed + i (paired across arms)
+  num_envs: 10                # envs stepped together (one batched policy call per replanning step)
   max_steps: 150
-  baseline_episodes: 10
-  num_envs: 1
-  overlay_anchor: 10
-  video: false
+  baselines: true             # scripted expert and random policy on the same episodes
+
+bootstrap:
+  resamples: 10000
+  seed: 0
 
 hydra:
   run:

@@ -1,80 +1,129 @@
-"""Train and evaluate the JOPAT variants (and/or pretrained vs scratch) under one budget; write the table.
+"""The multi-task Meta-World benchmark: every arm x training seed, trained and evaluated under one budget.
 
-    python -m recipes.ablate.main
-    python -m recipes.ablate.main variants=[joint] arms=[scratch,pretrained] data.num_demos=10
+    python -m recipes.ablate.main                          # all arms, 3 training seeds (hours on 2 cores)
+    python -m recipes.ablate.main seeds=[0] eval.episodes=10
+    python -m recipes.ablate.main --smoke                  # the pipeline in about a minute
+
+Each (arm, training seed) trains one task-conditioned model on the demonstrations of every task
+(``joint_pretrained`` first pretrains on the action-free videos) and plays the same
+``eval.episodes`` held-out episodes of every task (:func:`~jopat_rl.evaluation.first_episodes`), so
+arms pair episode by episode. The report (``table.md``, ``metrics.json``, ``benchmark.png``) gives
+each arm's success with a 95% interval bootstrapped over training seeds and episodes, and the paired
+difference of ``reference_arm`` against every other arm with its interval and the smallest
+difference the run could have detected. Rerunning the command resumes; several processes running
+it share the (arm, seed) jobs.
 """
 
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 from torchrl._utils import timeit
 
 from recipes.common import cli
 
 
-def run(cfg) -> dict:
-    from omegaconf import OmegaConf
-
-    from jopat_rl.loggers import make_logger
-    from recipes.ablate import utils
+def train_arm(cfg, data, arm: str, spec, folder: Path):
+    """Pretrain (if the arm is pretrained) and finetune; both resume from their checkpoints."""
     from recipes.common import stages
-    from recipes.common.report import ablation_table, plot_loss_curves, success_table, write_json
 
+    model_cfg = stages.cfg_model(cfg, data, variant=spec.variant)
+    init = None
+    if spec.pretrained:
+        init = stages.pretrain(cfg, data, folder / "pretrain", model_cfg=model_cfg, progress=cfg.progress).checkpoint
+    return stages.finetune(cfg, data, folder / "finetune", init_from=init, model_cfg=model_cfg,
+                           progress=cfg.progress).sampling_model
+
+
+def evaluate_cell(cfg, policy_fn, env_factory, task: str, path: Path, meta: dict) -> list[dict]:
+    """Play the missing episodes of one (policy, task) in chunks of ``eval.num_envs``, saving after each."""
+    from jopat_rl.evaluation import first_episodes
+    from recipes.ablate import utils
+
+    done = utils.read_episodes(path)
+    todo = utils.episode_seeds(cfg)[len(done):]
+    step = int(cfg.eval.num_envs)
+    for i in range(0, len(todo), step):
+        chunk = todo[i:i + step]
+        eps = first_episodes(policy_fn(len(chunk)), env_factory, task, chunk, int(cfg.eval.max_steps))
+        done += [e.as_dict() for e in eps]
+        utils.write_episodes(path, done, meta)
+    return done
+
+
+def run_job(cfg, data, arm: str, seed: int, run_dir: Path) -> bool:
+    """Train and evaluate one (arm, seed) unless another live process holds it; True if it ran."""
+    from recipes.ablate import utils
+    from recipes.ablate.report import provenance
+    from recipes.common import builders
+
+    folder = utils.job_dir(run_dir, arm, seed)
+    with utils.claim(folder) as mine:
+        if not mine:
+            print(f"[ablate] {arm} seed {seed}: held by another process, skipped", flush=True)
+            return False
+        scfg = utils.seed_config(cfg, seed)
+        t0 = time.perf_counter()
+        with timeit(f"train/{arm}"):
+            model = train_arm(scfg, data, arm, cfg.arms[arm], folder)
+        factory = builders.make_eval_env_factory(model.cfg, cfg.data.camera, int(cfg.eval.max_steps))
+        meta = {"arm": arm, "seed": seed, "variant": cfg.arms[arm].variant,
+                "pretrained": bool(cfg.arms[arm].pretrained), **provenance()}
+        for task in utils.tasks(cfg):
+            with timeit(f"evaluate/{arm}"):
+                eps = evaluate_cell(cfg, lambda n: builders.make_policy(model, seed=seed), factory, task,
+                                    folder / "episodes" / f"{task}.json", {**meta, "task": task})
+            print(f"[ablate] {arm} seed {seed} {task}: {sum(e['success'] for e in eps)}/{len(eps)}", flush=True)
+        print(f"[ablate] {arm} seed {seed}: done in {(time.perf_counter() - t0) / 60:.1f} min", flush=True)
+        return True
+
+
+def run_baselines(cfg, run_dir: Path) -> None:
+    """The scripted expert and a uniform-random policy on the same episodes (state-only env)."""
+    from functools import partial
+
+    from torchrl.data import Bounded
+    from torchrl.envs.utils import RandomPolicy
+
+    from jopat_rl.envs.metaworld import make_metaworld_env
+    from jopat_rl.experts import make_metaworld_expert
+    from recipes.ablate import utils
+    from recipes.ablate.report import provenance
+
+    factory = partial(make_metaworld_env, pixels=False, max_steps=int(cfg.eval.max_steps))
+    for name in ("expert", "random"):
+        for task in utils.tasks(cfg):
+            def policy_fn(n, task=task, name=name):
+                if name == "expert":
+                    return make_metaworld_expert(task)
+                return RandomPolicy(Bounded(-1.0, 1.0, shape=(n, 4)))
+
+            evaluate_cell(cfg, policy_fn, factory, task, run_dir / "baselines" / name / f"{task}.json",
+                          {"arm": name, "task": task, **provenance()})
+
+
+def run(cfg) -> dict:
+    from recipes.ablate import report, utils
+    from recipes.common import stages
+
+    cfg = utils.prepare(cfg)  # fills model.task_names, which the model check needs
     utils.validate(cfg)
-    t0 = time.perf_counter()
     timeit.reset()
     stages.set_threads(cfg)
     run_dir = utils.make_run_dir(cfg)
-    logger = make_logger(cfg.logger, run_dir, "ablate")
+    t0 = time.perf_counter()
+    print(f"[ablate] {len(cfg.arms)} arms x {len(cfg.seeds)} training seeds on {len(utils.tasks(cfg))} tasks, "
+          f"{cfg.eval.episodes} episodes per task; results under {run_dir}/", flush=True)
     data = utils.make_data(cfg)
-    task = cfg.data.task
-    results, rows, histories, notes = {}, {}, {}, {}
-    for variant in cfg.variants:
-        mcfg = stages.cfg_model(cfg, variant=variant)
+    for seed in cfg.seeds:  # seed-major: a stopped run has complete seeds for every arm
         for arm in cfg.arms:
-            name = variant if list(cfg.arms) == ["pretrained"] else f"{variant} ({arm})"
-            vdir = run_dir / f"{variant}_{arm}"
-            init = None
-            if arm == "pretrained" and variant != "action_only":
-                pre = stages.pretrain(cfg, data, vdir / "pretrain", logger=logger, model_cfg=mcfg,
-                                      progress=cfg.progress)
-                init, histories[f"{name} pretrain"] = pre.checkpoint, pre.history
-            elif arm == "pretrained":
-                notes[name] = "no future-state branch: not pretrainable on video; finetuning budget only"
-            ft = stages.finetune(cfg, data, vdir / "finetune", init_from=init, logger=logger, model_cfg=mcfg,
-                                 progress=cfg.progress)
-            histories[f"{name} finetune"] = ft.history
-            r = stages.evaluate_model(cfg, ft.sampling_model)
-            results[name] = {task: r}
-            rows[name] = r
-            print(f"[ablate] {name}: {r.successes}/{r.episodes} successes", flush=True)
-            write_json(run_dir / "partial.json", {k: v.as_dict() for k, v in rows.items()})
-    expert, rnd = stages.baselines(cfg)
-    rows.update({"scripted expert": expert, "random": rnd})
-    table = ablation_table(results, [task])
-    table += "\n\nFinal finetuning losses (mean of the last 50 steps):\n\n| Variant | loss | loss_action |\n|---|---:|---:|\n"
-    for k, h in histories.items():
-        if k.endswith("finetune") and h:
-            tail = h[-50:]
-            table += (f"| {k[:-len(' finetune')]} | {sum(r['loss'] for r in tail) / len(tail):.4f} | "
-                      f"{sum(r['loss_action'] for r in tail) / len(tail):.4f} |\n")
-    full = success_table(rows)
-    budget = (f"data: {cfg.data.num_demos} demos of {task} + {cfg.data.videos_per_task} action-free videos each of "
-              f"{list(cfg.data.video_tasks)}; pretrain {cfg.pretrain.steps} x {cfg.pretrain.batch_size}, "
-              f"finetune {cfg.finetune.steps} x {cfg.finetune.batch_size}; held-out seeds {list(cfg.eval.seeds)} x "
-              f"{cfg.eval.episodes} episodes, {cfg.eval.max_steps} steps max")
-    text = f"# JOPAT ablation (tiny)\n\n{budget}\n\n## Table 3 layout (SR %)\n\n{table}\n\n## With 95% Wilson intervals\n\n{full}\n"
-    if notes:
-        text += "\nNotes:\n" + "\n".join(f"- {k}: {v}" for k, v in notes.items()) + "\n"
-    (run_dir / "ablation_table.md").write_text(text)
-    plot_loss_curves({k: v for k, v in histories.items() if k.endswith("finetune")}, run_dir / "loss_curves.png",
-                     title="finetuning loss per variant")
-    out = {"results": {k: v.as_dict() for k, v in rows.items()}, "notes": notes, "budget": budget,
-           "wall_time_s": round(time.perf_counter() - t0, 1), "timings_s": timeit.todict(percall=False),
-           "config": OmegaConf.to_container(cfg, resolve=True)}
-    write_json(run_dir / "metrics.json", out)
-    print("\n" + text)
+            run_job(cfg, data, arm, int(seed), run_dir)
+    if cfg.eval.get("baselines", True):
+        run_baselines(cfg, run_dir)
+    out = report.write_report(cfg, run_dir)
+    out["wall_time_s"] = round(time.perf_counter() - t0, 1)
+    print("\n" + out["text"])
     return out
 
 

@@ -2,12 +2,17 @@ defaults:
   - config
   - _self_
 run_dir: runs/ablate_smoke
-variants: [joint, action_only]
+seeds: [0]
+arms:
+  joint: {variant: joint, pretrained: false}
+  action_only: {variant: action_only, pretrained: false}
+  joint_pretrained: {variant: joint, pretrained: true}
 model:
   depth: 1
 data:
-  num_demos: 2
-  video_tasks: [reach-v3]
+  task: [reach-v3, drawer-close-v3]
+  num_demos: 1
+  video_tasks: [button-press-v3]
   videos_per_task: 1
   steps: 30
 pretrain:
@@ -19,7 +24,8 @@ finetune:
   batch_size: 2
   warmup_steps: 1
 eval:
-  seeds: [100]
-  episodes: 1
-  max_steps: 16
-  baseline_episodes: 1
+  episodes: 2
+  num_envs: 2
+  max_steps: 12
+bootstrap:
+  resamples: 200

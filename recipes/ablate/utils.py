@@ -1,42 +1,157 @@
-"""``make_*`` builders and the config check of the ablation recipe."""
+"""Builders, the config check, the work claiming and the result files of the benchmark recipe.
+
+Layout of ``run_dir``::
+
+    <arm>/seed<s>/pretrain/, finetune/          training stages (checkpoints, loss history)
+    <arm>/seed<s>/episodes/<task>.json          evaluated episodes, rewritten atomically per chunk
+    <arm>/seed<s>/.claim                        the pid of the process working on it
+    baselines/<policy>/<task>.json              scripted expert and random policy, same episodes
+    table.md, metrics.json, benchmark.png       the report (rebuilt from the files above)
+"""
 
 from __future__ import annotations
 
+import contextlib
+import json
+import os
 from pathlib import Path
 
+from omegaconf import OmegaConf
+
+from jopat_rl.atomic import atomic_write_text
 from jopat_rl.config import VARIANTS
 from recipes.common import checks, stages
 from recipes.common.recipe_config import Checker
-
-ARMS = ("pretrained", "scratch")
 
 
 def validate(cfg) -> None:
     c = Checker(cfg, "recipes/ablate/config.yaml")
     checks.check_common(c)
     checks.check_model(c)
-    variants = c.get("variants")
-    if variants is not None:
-        bad = [v for v in variants if v not in VARIANTS]
-        if bad or not len(variants):
-            c.add(f"variants: expected a non-empty list of {list(VARIANTS)}, got {list(variants)}")
+    seeds = c.get("seeds")
+    if seeds is not None and (not len(seeds) or not all(isinstance(s, int) and s >= 0 for s in seeds)):
+        c.add(f"seeds: expected a non-empty list of integers >= 0, got {list(seeds)}")
     arms = c.get("arms")
-    if arms is not None and (not len(arms) or any(a not in ARMS for a in arms)):
-        c.add(f"arms: expected a non-empty list of {list(ARMS)}, got {list(arms)}")
-    need_video = arms is not None and "pretrained" in arms
+    if arms is not None:
+        if not len(arms):
+            c.add("arms: expected at least one arm")
+        for name, spec in arms.items():
+            if not isinstance(spec, dict) and not OmegaConf.is_dict(spec):
+                c.add(f"arms.{name}: expected {{variant: ..., pretrained: ...}}, got {spec!r}")
+            elif spec.get("variant") not in VARIANTS:
+                c.add(f"arms.{name}.variant: expected one of {list(VARIANTS)}, got {spec.get('variant')!r}")
+            elif not isinstance(spec.get("pretrained", False), bool):
+                c.add(f"arms.{name}.pretrained: expected true or false, got {spec.get('pretrained')!r}")
+        ref = c.get("reference_arm", None)
+        if ref is not None and ref not in arms:
+            c.add(f"reference_arm: {ref!r} is not one of the arms {list(arms)}")
+    need_video = arms is not None and any(bool(s.get("pretrained", False)) for s in arms.values())
     checks.check_data(c, need_demos=True, need_video=need_video)
     checks.check_stage(c, "pretrain")
     checks.check_stage(c, "finetune")
-    checks.check_eval(c)
+    c.integer("eval.episodes", 1)
+    c.integer("eval.first_seed", 0)
+    c.integer("eval.num_envs", 1)
+    c.integer("eval.max_steps", 1)
+    first, n = c.get("eval.first_seed", None), c.get("eval.episodes", None)
+    dseed = c.get("data.seed", None)
+    if None not in (first, n, dseed) and first <= dseed < first + n:
+        c.add(f"eval.first_seed: episodes use env seeds {first}..{first + n - 1}, which contain the demo seed "
+              f"data.seed={dseed}; evaluation layouts must be held out")
+    c.integer("bootstrap.resamples", 100)
     c.raise_if_any()
+
+
+def tasks(cfg) -> list[str]:
+    t = cfg.data.get("task") or []
+    return [t] if isinstance(t, str) else list(t)
+
+
+def prepare(cfg):
+    """The config with ``model.task_names`` filled in (demo tasks, then video tasks) when empty."""
+    cfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+    if cfg.model.get("task_conditioning", "none") != "none" and not cfg.model.get("task_names"):
+        video = list(cfg.data.get("video_tasks") or [])
+        cfg.model.task_names = tasks(cfg) + [t for t in video if t not in tasks(cfg)]
+    return cfg
+
+
+def needs_video(cfg) -> bool:
+    return any(bool(spec.get("pretrained", False)) for spec in cfg.arms.values())
 
 
 def make_data(cfg):
     bs = max(cfg.pretrain.batch_size, cfg.finetune.batch_size)
-    return stages.make_data(cfg, demos=True, videos="pretrained" in cfg.arms, batch_size=bs, progress=cfg.progress)
+    return stages.make_data(cfg, demos=True, videos=needs_video(cfg), batch_size=bs, progress=cfg.progress)
 
 
 def make_run_dir(cfg) -> Path:
     p = Path(cfg.run_dir)
     p.mkdir(parents=True, exist_ok=True)
     return p
+
+
+def seed_config(cfg, seed: int):
+    """The config one training seed runs with (``seed`` drives initialisation, batches and sampling)."""
+    return OmegaConf.merge(cfg, {"seed": int(seed)})
+
+
+def job_dir(run_dir: Path, arm: str, seed: int) -> Path:
+    return Path(run_dir) / arm / f"seed{seed}"
+
+
+def episode_seeds(cfg) -> list[int]:
+    return [int(cfg.eval.first_seed) + i for i in range(int(cfg.eval.episodes))]
+
+
+# --- claiming work -------------------------------------------------------------------------------
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def claim(folder: Path):
+    """Yield True if this process now owns ``folder`` (a lock file with its pid), False if a live
+    process does. A lock whose process is gone (killed) is taken over. Released on exit."""
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = folder / ".claim"
+    mine = False
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text().strip() or 0)
+            except (OSError, ValueError):
+                pid = 0
+            if pid and (pid == os.getpid() or _alive(pid)):
+                break
+            lock.unlink(missing_ok=True)  # stale: its process was killed
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        mine = True
+        break
+    try:
+        yield mine
+    finally:
+        if mine:
+            lock.unlink(missing_ok=True)
+
+
+# --- episode files -----------------------------------------------------------------------------
+def read_episodes(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    return json.loads(path.read_text())["episodes"]
+
+
+def write_episodes(path: Path, episodes: list[dict], meta: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps({**meta, "episodes": episodes}, indent=0))

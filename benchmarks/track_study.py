@@ -1,0 +1,162 @@
+"""Why are sampled tracks poor? Prediction type, track coordinates, x0 clipping and sampling steps.
+
+Each arm trains the tiny joint model from scratch on the quickstart's demonstrations (the same
+data, seed and budget for every arm, through ``recipes.common.stages.finetune``), then reports
+
+* the sampled-track metrics on held-out windows (:func:`jopat_rl.evaluation.sampled_track_metrics`)
+  at 10, 25 and 100 DDIM steps, next to the "no motion" reference;
+* the held-out success rate at the config's 10 steps.
+
+Results are written atomically per arm to ``<out>/<arm>/result.json`` (with the commit, machine
+and command), and training resumes from its checkpoints, so a killed study continues where it
+stopped. ``docs/results.md`` holds the table this prints.
+
+Usage (from the repository root)::
+
+    MUJOCO_GL=egl PYTHONPATH=. python benchmarks/track_study.py --out runs/track_study
+    MUJOCO_GL=egl PYTHONPATH=. python benchmarks/track_study.py --arms eps_abs eps_abs_clip --steps 200
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+# Trained arms: name -> overrides of JOPATConfig.tiny(). The first is the paper's parametrisation.
+# Each is sampled with and without its x0 clip (a sampling setting: same weights). The clip ranges
+# leave room for out-of-frame points: +-1.5 is a quarter frame beyond each border in absolute
+# coordinates; +-8 is a whole frame of motion in displacement coordinates (scale 4).
+ARMS = {
+    "eps_abs": dict(prediction_type="epsilon", track_coordinates="absolute", clip_track=1.5),
+    "x0_abs": dict(prediction_type={"track": "sample"}, track_coordinates="absolute", clip_track=1.5),
+    "v_abs": dict(prediction_type={"track": "v_prediction"}, track_coordinates="absolute", clip_track=1.5),
+    "eps_disp": dict(prediction_type="epsilon", track_coordinates="displacement", clip_track=8.0),
+    "x0_disp": dict(prediction_type={"track": "sample"}, track_coordinates="displacement", clip_track=8.0),
+    "v_disp": dict(prediction_type={"track": "v_prediction"}, track_coordinates="displacement", clip_track=8.0),
+}
+STEP_COUNTS = (10, 25, 100)
+
+
+def _commit() -> str:
+    try:
+        return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True).strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {torch.get_num_threads()} thread(s), torch {torch.__version__}"
+
+
+def study_config(args, arm: str):
+    base = OmegaConf.load(Path("recipes/quickstart/config.yaml"))
+    base.pop("hydra", None)
+    cfg = OmegaConf.merge(base, {
+        "run_dir": str(Path(args.out) / arm), "work_dir": args.work_dir, "progress": False,
+        "model": {**ARMS[arm], "variant": "joint"},
+        "finetune": {"steps": args.steps, "ckpt_every": max(1, args.steps // 4)},
+        "eval": {"episodes": args.episodes},
+    })
+    return cfg
+
+
+def train_arm(args, arm: str, data):
+    """Train (or resume, or reload when finished) one arm; returns the stage result and its seconds."""
+    from recipes.common import stages
+
+    cfg = study_config(args, arm)
+    t0 = time.perf_counter()
+    ft = stages.finetune(cfg, data, Path(cfg.run_dir), init_from=None, progress=False)
+    return ft, time.perf_counter() - t0
+
+
+def run_arm(args, arm: str, data) -> dict:
+    from jopat_rl.atomic import atomic_write_text
+    from jopat_rl.evaluation import sampled_track_metrics
+    from recipes.common import builders, stages
+
+    out = Path(args.out) / arm / "result.json"
+    if out.exists():
+        return json.loads(out.read_text())
+    cfg = study_config(args, arm)
+    t0 = time.perf_counter()
+    ft, train_s = train_arm(args, arm, data)
+    model = ft.sampling_model.eval()
+    windows = builders.held_out_windows(cfg, model.cfg)
+    tracks = {}
+    for n in STEP_COUNTS:
+        m = model.with_sampling(num_inference_steps=n)
+        tracks[str(n)] = sampled_track_metrics(m, windows, generator=torch.Generator().manual_seed(0))
+    rep = stages.evaluate_model(cfg, model)
+    result = {
+        "arm": arm, "overrides": ARMS[arm], "steps": args.steps, "tracks": tracks,
+        "success": rep.as_dict(), "train_seconds": round(train_s, 1),
+        "final_loss_track": ft.history[-1].get("loss_track") if ft.history else None,
+        "commit": _commit(), "machine": _machine(), "command": " ".join(sys.argv),
+        "wall_seconds": round(time.perf_counter() - t0, 1),
+    }
+    atomic_write_text(out, json.dumps(result, indent=1, default=float))
+    return result
+
+
+def table(results: list[dict]) -> str:
+    head = ("| arm | track prediction | coordinates | x0 clip | error 10 / 25 / 100 steps (px) | "
+            "no-motion (px) | δ_avg (10 steps) | jitter pred / GT (px/step) | success |")
+    lines = [head, "|" + "---|" * 9]
+    for r in results:
+        o, t = r["overrides"], r["tracks"]
+        pt = o["prediction_type"] if isinstance(o["prediction_type"], str) else o["prediction_type"]["track"]
+        errs = " / ".join(f"{t[str(n)]['error_px']:.2f}" for n in STEP_COUNTS)
+        s = r["success"]
+        lo, hi = s["ci95"]
+        lines.append(
+            f"| {r['arm']} | {pt} | {o['track_coordinates']} | {o['clip_track']} | {errs} | "
+            f"{t['10']['no_motion']['error_px']:.2f} | {t['10']['delta_avg']:.2f} | "
+            f"{t['10']['pred_motion_px']:.2f} / {t['10']['gt_motion_px']:.2f} | "
+            f"{s['successes']}/{s['episodes']} [{100 * lo:.0f}, {100 * hi:.0f}]% |")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--out", default="runs/track_study")
+    p.add_argument("--work-dir", default="runs/cache")
+    p.add_argument("--arms", nargs="*", default=list(ARMS))
+    p.add_argument("--steps", type=int, default=800)
+    p.add_argument("--episodes", type=int, default=10, help="per held-out seed (2 seeds)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--train-only", action="store_true", help="train (or resume) every arm, evaluate nothing")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    from recipes.common import stages
+
+    unknown = [a for a in args.arms if a not in ARMS]
+    if unknown:
+        p.error(f"unknown arms {unknown}; known: {list(ARMS)}")
+    data = stages.make_data(study_config(args, args.arms[0]), videos=False, batch_size=16, progress=False)
+    if args.train_only:
+        for arm in args.arms:
+            print(f"{arm}: trained in {train_arm(args, arm, data)[1]:.0f} s", flush=True)
+        return
+    results = [run_arm(args, arm, data) for arm in args.arms]
+    print(table(results))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,168 @@
+"""The benchmark's report, rebuilt from the episode files: Table 3 layout, intervals, paired differences.
+
+Only complete (arm, seed) jobs enter the statistics (every task with all ``eval.episodes``); the
+table says how many seeds each arm has, so a partial run reports what it has.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+from recipes.ablate import utils
+from recipes.common.report import _subplots, write_json
+
+
+def provenance() -> dict:
+    """Commit, machine and command, stored beside every result."""
+    try:
+        commit = subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True,
+                                         stderr=subprocess.DEVNULL).strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = "unknown"
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return {"commit": commit, "machine": f"{socket.gethostname()}: {cpu}, {os.cpu_count()} cores, "
+            f"{torch.get_num_threads()} torch thread(s)", "command": " ".join(sys.argv)}
+
+
+def load_arm(cfg, run_dir: Path, arm: str) -> tuple[torch.Tensor | None, list[int]]:
+    """``success [seeds, tasks, episodes]`` of the arm's complete seeds, and those seeds."""
+    n, rows, seeds = int(cfg.eval.episodes), [], []
+    for seed in cfg.seeds:
+        cells = [utils.read_episodes(utils.job_dir(run_dir, arm, int(seed)) / "episodes" / f"{t}.json")
+                 for t in utils.tasks(cfg)]
+        if all(len(c) >= n for c in cells):
+            rows.append([[bool(e["success"]) for e in c[:n]] for c in cells])
+            seeds.append(int(seed))
+    return (torch.tensor(rows) if rows else None), seeds
+
+
+def load_baseline(cfg, run_dir: Path, name: str) -> torch.Tensor | None:
+    n = int(cfg.eval.episodes)
+    cells = [utils.read_episodes(run_dir / "baselines" / name / f"{t}.json") for t in utils.tasks(cfg)]
+    if not all(len(c) >= n for c in cells):
+        return None
+    return torch.tensor([[[bool(e["success"]) for e in c[:n]] for c in cells]])
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def summarise(cfg, run_dir: Path) -> dict:
+    from jopat_rl.evaluation import bootstrap_mean, paired_difference
+
+    boot = dict(resamples=int(cfg.bootstrap.resamples), seed=int(cfg.bootstrap.seed))
+    arms = {}
+    for arm in cfg.arms:
+        x, seeds = load_arm(cfg, run_dir, arm)
+        if x is None:
+            continue
+        mean, lo, hi = bootstrap_mean(x, **boot)
+        arms[arm] = {"success": x, "seeds": seeds, "mean": mean, "ci95": (lo, hi),
+                     "per_task": x.float().mean(dim=(0, 2)).tolist(),
+                     "per_seed": x.float().mean(dim=(1, 2)).tolist()}
+    ref = cfg.get("reference_arm", "joint")
+    diffs = {}
+    if ref in arms:
+        for arm, r in arms.items():
+            if arm == ref:
+                continue
+            common = sorted(set(r["seeds"]) & set(arms[ref]["seeds"]))
+            if not common:
+                continue
+            pick = lambda a: a["success"][[a["seeds"].index(s) for s in common]]  # noqa: E731
+            diffs[arm] = {**paired_difference(pick(arms[ref]), pick(r), **boot), "seeds": common}
+    baselines = {}
+    for name in ("expert", "random"):
+        x = load_baseline(cfg, run_dir, name)
+        if x is not None:
+            baselines[name] = {"mean": float(x.float().mean()), "per_task": x.float().mean(dim=(0, 2)).tolist()}
+    return {"arms": arms, "differences": diffs, "reference": ref, "baselines": baselines}
+
+
+def table_text(cfg, s: dict) -> str:
+    tasks = utils.tasks(cfg)
+    arms, base = s["arms"], s["baselines"]
+    cols = list(arms) + list(base)
+    lines = ["| Task | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
+    for i, t in enumerate(tasks):
+        vals = [_pct(arms[a]["per_task"][i]) for a in arms] + [_pct(base[b]["per_task"][i]) for b in base]
+        lines.append(f"| {t} | " + " | ".join(vals) + " |")
+    avg = [f"**{_pct(arms[a]['mean'])}**" for a in arms] + [f"**{_pct(base[b]['mean'])}**" for b in base]
+    lines.append("| **Average SR** | " + " | ".join(avg) + " |")
+    ci = [f"[{_pct(arms[a]['ci95'][0])}, {_pct(arms[a]['ci95'][1])}]" for a in arms] + ["" for _ in base]
+    lines.append("| 95% interval | " + " | ".join(ci) + " |")
+    lines.append("| training seeds | " + " | ".join(str(len(arms[a]["seeds"])) for a in arms)
+                 + " | " * len(base) + " |")
+    out = ["## Success rate (%), Table 3 layout", "", *lines, ""]
+    if s["differences"]:
+        ref = s["reference"]
+        out += [f"## Paired difference: {ref} minus each arm (percentage points)", "",
+                "| arm | difference | 95% interval | detectable (80% power) | seeds |", "|---|---:|---:|---:|---:|"]
+        for arm, d in s["differences"].items():
+            out.append(f"| {arm} | {100 * d['difference']:+.1f} | [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}] | "
+                       f"{100 * d['detectable']:.1f} | {len(d['seeds'])} |")
+        out.append("")
+    return "\n".join(out)
+
+
+def budget_text(cfg) -> str:
+    d = cfg.data
+    arms = ", ".join(f"{k} ({v.variant}{', video-pretrained' if v.pretrained else ''})" for k, v in cfg.arms.items())
+    return (f"Tasks: {list(utils.tasks(cfg))}; {d.num_demos} demos per task (layouts of seed {d.seed}); "
+            f"action-free videos: {d.videos_per_task} each of {list(d.video_tasks)} (used by pretrained arms). "
+            f"Arms: {arms}. Training seeds {list(cfg.seeds)}; pretraining {cfg.pretrain.steps} x "
+            f"{cfg.pretrain.batch_size}; finetuning {cfg.finetune.steps} x {cfg.finetune.batch_size}. Evaluation: "
+            f"{cfg.eval.episodes} held-out episodes per task, seed and arm (env seeds {cfg.eval.first_seed}.."
+            f"{int(cfg.eval.first_seed) + int(cfg.eval.episodes) - 1}, the same for every arm), at most "
+            f"{cfg.eval.max_steps} steps. Intervals: {cfg.bootstrap.resamples} bootstrap resamples over training "
+            f"seeds and episodes.")
+
+
+def plot(cfg, s: dict, path: Path) -> Path | None:
+    if not s["arms"]:
+        return None
+    fig, ax = _subplots(1, 1, (1.4 * len(s["arms"]) + 2, 3.5))
+    names = list(s["arms"])
+    means = [100 * s["arms"][a]["mean"] for a in names]
+    lo = [m - 100 * s["arms"][a]["ci95"][0] for m, a in zip(means, names)]
+    hi = [100 * s["arms"][a]["ci95"][1] - m for m, a in zip(means, names)]
+    ax.bar(range(len(names)), means, yerr=[lo, hi], capsize=4, color="tab:blue")
+    for b, v in s["baselines"].items():
+        ax.axhline(100 * v["mean"], ls="--", lw=1, color="grey")
+        ax.text(len(names) - 0.5, 100 * v["mean"], b, va="bottom", ha="right", fontsize=8)
+    ax.set_xticks(range(len(names)), names, rotation=20)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title(f"{len(utils.tasks(cfg))} Meta-World tasks, {cfg.eval.episodes} episodes each; 95% bootstrap CI")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    return path
+
+
+def write_report(cfg, run_dir: Path) -> dict:
+    s = summarise(cfg, run_dir)
+    text = f"# JOPAT multi-task benchmark\n\n{budget_text(cfg)}\n\n{table_text(cfg, s)}"
+    (run_dir / "table.md").write_text(text)
+    png = plot(cfg, s, run_dir / "benchmark.png")
+    metrics = {
+        "arms": {a: {k: v for k, v in r.items() if k != "success"} for a, r in s["arms"].items()},
+        "differences": s["differences"], "reference_arm": s["reference"], "baselines": s["baselines"],
+        "budget": budget_text(cfg), "files": {"table": str(run_dir / "table.md"), "plot": str(png) if png else None},
+        "config": OmegaConf.to_container(cfg, resolve=True), **provenance(),
+    }
+    write_json(run_dir / "metrics.json", metrics)
+    return {**metrics, "text": text}
