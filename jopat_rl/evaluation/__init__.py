@@ -2,7 +2,9 @@
 
 * :mod:`.loop`     :func:`evaluate`, complete episodes through a TorchRL collector;
 * :mod:`.results`  :class:`TaskResult`, :class:`EvalReport`, :func:`wilson_interval`;
-* :mod:`.tables`   :func:`suite_table` (the paper's Table 1).
+* :mod:`.tables`   :func:`suite_table` (the paper's Table 1);
+* :mod:`.track_quality` :func:`sampled_track_metrics`, the world model's sampled tracks scored
+  against ground truth on held-out windows (pixel error, TAP-Vid δ_avg / OA / AJ, no-motion reference).
 
 The fault wrapper lives with the envs (:class:`jopat_rl.envs.fault_guard.FaultGuard`) and the
 video writer with the loggers (:class:`jopat_rl.loggers.MP4Logger`).
@@ -11,6 +13,12 @@ video writer with the loggers (:class:`jopat_rl.loggers.MP4Logger`).
 from jopat_rl.evaluation.loop import episode_stats, evaluate
 from jopat_rl.evaluation.results import EvalReport, TaskResult, wilson_interval
 from jopat_rl.evaluation.tables import TABLE1_COLUMNS, suite_table
+from jopat_rl.evaluation.track_quality import (
+    format_track_metrics,
+    no_motion_tracks,
+    sampled_track_metrics,
+    score_tracks,
+)
 
 __all__ = ["evaluate", "episode_stats", "EvalReport", "TaskResult", "wilson_interval", "TABLE1_COLUMNS",
-           "suite_table"]
+           "suite_table", "sampled_track_metrics", "score_tracks", "no_motion_tracks", "format_track_metrics"]
