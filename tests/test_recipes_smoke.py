@@ -39,7 +39,8 @@ def quickstart_run(tmp_path_factory):
 def test_quickstart_smoke_writes_the_report(quickstart_run, capsys):
     tmp, metrics = quickstart_run
     run = tmp / "run"
-    for name in ("metrics.json", "loss_curves.png", "success_table.md", "tracks_heldout.png", "rollout.mp4"):
+    for name in ("metrics.json", "loss_curves.png", "success_table.md", "tracks_heldout.png", "track_error.png",
+                 "rollout.mp4"):
         assert (run / name).is_file() and (run / name).stat().st_size > 0, name
     m = json.loads((run / "metrics.json").read_text())
     assert set(m["results"]) == {"JOPAT (tiny, EMA)", "scripted expert", "random"}
@@ -49,6 +50,17 @@ def test_quickstart_smoke_writes_the_report(quickstart_run, capsys):
     assert (run / "pretrain" / "checkpoints" / "ckpt_00000003.pt").is_file()
     assert (run / "logs" / "quickstart" / "scalars" / "finetune" / "loss.csv").is_file()  # torchrl CSV logger
     assert "95% Wilson CI" in (run / "success_table.md").read_text()
+    # sampled-track metrics of the EMA model: anchors 0, 4, ..., 28 of the 30-step held-out episode
+    tm = m["track_metrics"]
+    assert (tm["windows"], tm["horizon"], tm["points"], tm["seeds"], tm["every"]) == (8, 19, 100, [100], 4)
+    assert tm["thresholds_px"] == [0.25, 0.5, 1.0, 2.0, 4.0] and tm["visibility"]
+    for score in (tm["model"], tm["no_motion"]):
+        assert len(score["error_px_per_step"]) == 19 and score["error_px"] >= 0
+        for key in ("average_position_accuracy", "occlusion_accuracy", "average_jaccard"):
+            assert 0.0 <= score[key] <= 1.0, key
+    assert tm["no_motion"]["error_px"] < 5.0  # the expert barely moves in 19 steps: the trivial guess is close
+    assert m["files"]["track_error"].endswith("track_error.png")
+    assert "no-motion reference" in (run / "success_table.md").read_text()
     # pretraining saw only action-free samples
     hist = json.loads((run / "pretrain" / "pretrain_history.json").read_text())
     assert all(h["action_free_fraction"] == 1.0 for h in hist)
@@ -93,7 +105,9 @@ def test_ablate_smoke(tmp_path):
     cfg = _cfg("ablate", [f"run_dir={tmp_path}/run", f"work_dir={tmp_path}/cache"])
     out = main.run(cfg)
     assert {"joint", "action_only", "scripted expert", "random"} <= set(out["results"])
-    assert "Average SR" in (tmp_path / "run" / "ablation_table.md").read_text()
+    assert out["track_metrics"]["action_only"] is None and out["track_metrics"]["joint"]["windows"] == 8
+    text = (tmp_path / "run" / "ablation_table.md").read_text()
+    assert "Average SR" in text and "| action_only | no tracks |" in text and "joint: no-motion reference" in text
 
 
 @pytest.mark.slow
@@ -106,3 +120,4 @@ def test_pretrain_then_finetune_recipes(tmp_path):
     res = ft.run(_cfg("finetune", [f"run_dir={tmp_path}/ft", f"work_dir={tmp_path}/cache",
                                    f"init_from={out['model_ema']}"]))
     assert res["init_from"] == out["model_ema"] and "results" in res
+    assert res["track_metrics"]["windows"] == 8 and "average_jaccard" in res["track_metrics"]["model"]

@@ -175,3 +175,19 @@ def test_docstring_examples_run():
     res = doctest.testmod(mod)
     assert res.attempted > 0 and res.failed == 0
 
+
+def test_summary_line_and_report_table():
+    from jopat_rl.evaluation import format_track_metrics
+    from recipes.common.report import track_table
+    from recipes.common.stages import track_summary
+
+    gt, vis, mask = _gt()
+    score = score_tracks(gt + torch.tensor([3.0, 0.0]), vis, gt, vis, mask, image_size=S)
+    ref = score_tracks(gt, vis, gt, vis, mask, image_size=S)
+    m = {"windows": 2, "model": score, "no_motion": ref, "gt_motion_px": 1.0}
+    line = format_track_metrics(m)
+    assert line.startswith("error 3.00 px (no-motion 0.00 px), δ_avg 0.20 (no-motion 1.00), OA 1.00, AJ 0.20")  # 3 px < 4 px only
+    assert track_summary(m).startswith("tracks (held-out, 2 windows): error 3.00 px")
+    assert track_summary(None).startswith("tracks: none")
+    table = track_table({"joint": m, "action_only": None})
+    assert "| joint | 2 | 3.00 | 0.20 | 1.00 | 0.20 |" in table and "| action_only | no tracks |" in table

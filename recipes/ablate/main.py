@@ -16,10 +16,11 @@ from recipes.common import cli
 def run(cfg) -> dict:
     from omegaconf import OmegaConf
 
+    from jopat_rl.data.windows import WindowSpec
     from jopat_rl.loggers import make_logger
     from recipes.ablate import utils
     from recipes.common import stages
-    from recipes.common.report import ablation_table, plot_loss_curves, success_table, write_json
+    from recipes.common.report import ablation_table, plot_loss_curves, success_table, track_table, write_json
 
     utils.validate(cfg)
     t0 = time.perf_counter()
@@ -29,7 +30,8 @@ def run(cfg) -> dict:
     logger = make_logger(cfg.logger, run_dir, "ablate")
     data = utils.make_data(cfg)
     task = cfg.data.task
-    results, rows, histories, notes = {}, {}, {}, {}
+    results, rows, histories, notes, tracks = {}, {}, {}, {}, {}
+    windows = {}  # held-out windows with GT tracks, per window shape (built once, shared by the variants)
     for variant in cfg.variants:
         mcfg = stages.cfg_model(cfg, variant=variant)
         for arm in cfg.arms:
@@ -48,7 +50,15 @@ def run(cfg) -> dict:
             r = stages.evaluate_model(cfg, ft.sampling_model)
             results[name] = {task: r}
             rows[name] = r
-            print(f"[ablate] {name}: {r.successes}/{r.episodes} successes", flush=True)
+            if mcfg.has_track:
+                key = (mcfg.image_size, mcfg.track_grid, WindowSpec.from_config(mcfg))
+                if key not in windows:
+                    windows[key] = stages.held_out_windows(cfg, mcfg)
+                tracks[name] = stages.track_metrics(cfg, ft.sampling_model, windows[key])
+            else:
+                tracks[name] = None
+            print(f"[ablate] {name}: {r.successes}/{r.episodes} successes; {stages.track_summary(tracks[name])}",
+                  flush=True)
             write_json(run_dir / "partial.json", {k: v.as_dict() for k, v in rows.items()})
     expert, rnd = stages.baselines(cfg)
     rows.update({"scripted expert": expert, "random": rnd})
@@ -65,13 +75,19 @@ def run(cfg) -> dict:
               f"finetune {cfg.finetune.steps} x {cfg.finetune.batch_size}; held-out seeds {list(cfg.eval.seeds)} x "
               f"{cfg.eval.episodes} episodes, {cfg.eval.max_steps} steps max")
     text = f"# JOPAT ablation (tiny)\n\n{budget}\n\n## Table 3 layout (SR %)\n\n{table}\n\n## With 95% Wilson intervals\n\n{full}\n"
+    if any(m is not None for m in tracks.values()):
+        m0 = next(m for m in tracks.values() if m is not None)
+        text += (f"\n## Sampled tracks (held-out seeds {m0['seeds']}, anchors t = 0, {m0['every']}, ..., "
+                 f"{m0['windows']} windows)\n\nError on GT-visible points; TAP-Vid δ_avg / OA / AJ with thresholds "
+                 f"{m0['thresholds_px']} px at {m0['image_size']}x{m0['image_size']} (1-16 px at 256x256); "
+                 f"'-': no visibility head.\n\n{track_table(tracks)}\n")
     if notes:
         text += "\nNotes:\n" + "\n".join(f"- {k}: {v}" for k, v in notes.items()) + "\n"
     (run_dir / "ablation_table.md").write_text(text)
     plot_loss_curves({k: v for k, v in histories.items() if k.endswith("finetune")}, run_dir / "loss_curves.png",
                      title="finetuning loss per variant")
-    out = {"results": {k: v.as_dict() for k, v in rows.items()}, "notes": notes, "budget": budget,
-           "wall_time_s": round(time.perf_counter() - t0, 1), "timings_s": timeit.todict(percall=False),
+    out = {"results": {k: v.as_dict() for k, v in rows.items()}, "track_metrics": tracks, "notes": notes,
+           "budget": budget, "wall_time_s": round(time.perf_counter() - t0, 1), "timings_s": timeit.todict(percall=False),
            "config": OmegaConf.to_container(cfg, resolve=True)}
     write_json(run_dir / "metrics.json", out)
     print("\n" + text)

@@ -37,7 +37,7 @@ if TYPE_CHECKING:
 
 __all__ = ["MemoSource", "MetaWorldData", "make_metaworld_source", "make_metaworld_data", "make_model",
            "make_eval_env_factory", "make_policy", "make_synthetic_sampler", "evaluate_baselines",
-           "held_out_window"]
+           "held_out_window", "held_out_windows"]
 
 
 class MemoSource:
@@ -256,19 +256,37 @@ def evaluate_baselines(task: str, seeds: Sequence[int], episodes: int, max_steps
     return expert[task], rnd[task]
 
 
-def held_out_window(task: str, camera: str, image_size: int, grid_size: int, steps: int, seed: int,
-                    work_dir: str | os.PathLike, anchor: int = 10, *, spec: WindowSpec) -> TensorDict:
-    """One window of ``spec`` (with ground-truth tracks and visibility) of a held-out-seed expert episode."""
+def held_out_windows(task: str, camera: str, image_size: int, grid_size: int, steps: int, seeds: Sequence[int],
+                     work_dir: str | os.PathLike, *, spec: WindowSpec, every: int = 1) -> TensorDict:
+    """Windows of ``spec`` (with ground-truth tracks and visibility) of one held-out expert episode per
+    seed in ``seeds``: anchors ``0, every, 2 every, ...`` of each, concatenated, with their anchor
+    ``step`` and ``seed``. The tracks are cached under ``work_dir/tracks`` like the training data's."""
     from jopat_rl.data.track_cache import TrackCache, extract_tracks
     from jopat_rl.data.windows import build_window_samples
 
-    src = make_metaworld_source(task, 1, steps, camera, image_size, seed)
-    cache = _cache_dir(Path(work_dir) / "tracks", task, 1, steps, camera, image_size, grid_size, seed, 0.0, spec)
-    extract_tracks(src, cache, spec=spec, grid_size=grid_size, progress=False)
-    ep = src.load(0)
-    src.close()
-    samples = build_window_samples(ep.data, TrackCache(cache).read(0)["windows"], spec,
-                                   action_dim=ep.data[K.ACTION].shape[-1])
+    if every < 1:
+        raise ValueError(f"held_out_windows: every={every} must be >= 1")
+    parts = []
+    for seed in seeds:
+        src = make_metaworld_source(task, 1, steps, camera, image_size, int(seed))
+        cache = _cache_dir(Path(work_dir) / "tracks", task, 1, steps, camera, image_size, grid_size, int(seed), 0.0,
+                           spec)
+        extract_tracks(src, cache, spec=spec, grid_size=grid_size, progress=False)
+        ep = src.load(0)
+        src.close()
+        samples = build_window_samples(ep.data, TrackCache(cache).read(0)["windows"], spec,
+                                       action_dim=ep.data[K.ACTION].shape[-1])
+        samples = samples[samples["step"] % every == 0]
+        samples["seed"] = torch.full(samples.batch_size, int(seed))
+        parts.append(samples)
+    return torch.cat(parts)
+
+
+def held_out_window(task: str, camera: str, image_size: int, grid_size: int, steps: int, seed: int,
+                    work_dir: str | os.PathLike, anchor: int = 10, *, spec: WindowSpec) -> TensorDict:
+    """One window of ``spec`` (with ground-truth tracks and visibility) of a held-out-seed expert episode:
+    the one at step ``anchor`` (the last one of a shorter episode)."""
+    samples = held_out_windows(task, camera, image_size, grid_size, steps, [seed], work_dir, spec=spec)
     return samples[min(anchor, samples.batch_size[0] - 1)]
 
 

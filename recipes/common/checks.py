@@ -120,6 +120,9 @@ def check_eval(c) -> None:
     c.integer("eval.episodes", 1)
     c.integer("eval.max_steps", 1)
     c.integer("eval.baseline_episodes", 1)
+    for key in ("eval.track_episodes", "eval.track_every"):  # optional: the held-out windows of track_metrics
+        if c.get(key, None) is not None:
+            c.integer(key, 1)
     dseed = c.get("data.seed", None)
     if seeds is not None and dseed is not None and dseed in list(seeds):
         c.add(f"eval.seeds: {list(seeds)} contains the training data seed {dseed}; evaluation seeds must be held out")

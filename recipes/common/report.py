@@ -1,6 +1,6 @@
 """Run-directory artefacts, readable without a notebook: ``metrics.json``, loss curves (PNG),
-the success-rate table (Markdown), predicted-vs-ground-truth tracks with visibility (PNG) and a
-rollout video (mp4)."""
+the success-rate table (Markdown) with the sampled-track metrics, predicted-vs-ground-truth tracks
+with visibility (PNG), the per-horizon-step track error (PNG) and a rollout video (mp4)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ import torch
 from jopat_rl.atomic import atomic_write_text
 
 __all__ = ["write_json", "plot_loss_curves", "success_table", "plot_track_overlay", "record_rollout_video",
-           "ablation_table"]
+           "ablation_table", "track_table", "plot_track_error"]
 
 
 def _subplots(nrows: int, ncols: int, figsize, **kwargs):
@@ -99,13 +99,60 @@ def ablation_table(results: Mapping[str, Mapping[str, object]], tasks: Sequence[
     return "\n".join(lines)
 
 
+def _num(v, fmt: str = ".2f") -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def track_table(rows: Mapping[str, Mapping | None]) -> str:
+    """Markdown table of :func:`~jopat_rl.evaluation.sampled_track_metrics` results keyed by model name:
+    a row per model and one for its no-motion reference; ``-`` where a metric does not apply (no
+    visibility head) and "no tracks" for a ``None`` entry (a variant without tracks)."""
+    lines = ["| Tracks | Windows | Error (px) | δ_avg | OA | AJ | Motion (px/step) |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    for name, m in rows.items():
+        if m is None:
+            lines.append(f"| {name} | no tracks | - | - | - | - | - |")
+            continue
+        for label, s, motion in ((name, m["model"], m["model"]["motion_px"]),
+                                 (f"{name}: no-motion reference", m["no_motion"], 0.0)):
+            lines.append(f"| {label} | {m['windows']} | {_num(s['error_px'])} | "
+                         f"{_num(s['average_position_accuracy'])} | {_num(s.get('occlusion_accuracy'))} | "
+                         f"{_num(s.get('average_jaccard'))} | {_num(motion)} |")
+        lines.append(f"| {name}: ground truth | {m['windows']} | - | - | - | - | {_num(m['gt_motion_px'])} |")
+    return "\n".join(lines)
+
+
+def plot_track_error(track_metrics: Mapping, path: str | os.PathLike, title: str = "held-out tracks") -> Path:
+    """Mean pixel error on GT-visible points per horizon step: the model and the no-motion reference."""
+    fig, axes = _subplots(1, 1, figsize=(5.5, 3.4), squeeze=False)
+    ax = axes[0, 0]
+    for label, key, style in (("JOPAT (sampled)", "model", "-o"), ("no-motion reference", "no_motion", "--")):
+        err = [np.nan if e is None else e for e in track_metrics[key]["error_px_per_step"]]
+        ax.plot(np.arange(1, len(err) + 1), err, style, ms=3, label=label)
+    if all(e is None or e > 0 for key in ("model", "no_motion") for e in track_metrics[key]["error_px_per_step"]):
+        ax.set_yscale("log")  # the model's and the no-motion error can lie orders of magnitude apart
+    ax.xaxis.get_major_locator().set_params(integer=True)
+    ax.set_xlabel("horizon step k (frame t+k)")
+    ax.set_ylabel("error on GT-visible points (px)")
+    ax.set_title(f"{title}, {track_metrics['windows']} windows", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return Path(path)
+
+
 @torch.no_grad()
 def plot_track_overlay(model, window, path: str | os.PathLike, seed: int = 0,
                        title: str = "held-out frame") -> Path | None:
     """Predicted tracks (sampled with the model, 10 DDIM steps) over the ground-truth tracks of
     ``window`` on its reference frame ``o_t``. Ground truth: green, filled where visible, hollow
     where occluded / out of frame; prediction: orange, filled where the predicted visibility
-    probability > 0.5, hollow otherwise. Returns ``None`` for variants without tracks."""
+    probability > 0.5, hollow otherwise. The prediction's title gives its error on the GT-visible
+    points of the window (and δ_avg, visibility accuracy; :func:`~jopat_rl.evaluation.score_tracks`).
+    Returns ``None`` for variants without tracks."""
+    from jopat_rl.evaluation import score_tracks
+
     if not model.cfg.has_track:
         return None
     model.eval()
@@ -115,6 +162,9 @@ def plot_track_overlay(model, window, path: str | os.PathLike, seed: int = 0,
     pvis = torch.sigmoid(out["visibility"][0]).numpy() > 0.5 if "visibility" in out else np.ones(pred.shape[:2], bool)
     gt = window["tracks"].numpy()
     gvis = window["visibility"].numpy()
+    mask = window["track_mask"][None] if "track_mask" in window.keys() else None
+    score = score_tracks(out["track"], torch.from_numpy(pvis)[None] if "visibility" in out else None,
+                         window["tracks"][None], window["visibility"][None], mask, image_size=model.cfg.image_size)
     img = frames[0, -1].permute(1, 2, 0).numpy()  # upright: the env's own frames, as the model saw them
     S = img.shape[0]
     fig, axes = _subplots(1, 2, figsize=(9, 4.6))
@@ -131,10 +181,10 @@ def plot_track_overlay(model, window, path: str | os.PathLike, seed: int = 0,
         ax.set_xlim(-0.5, S - 0.5)
         ax.set_ylim(S - 0.5, -0.5)
         acc = ""
-        if name.startswith("JOPAT") and "visibility" in out:
-            acc = f", vis. acc. {(pvis == gvis).mean():.2f}"
-            err = np.linalg.norm(pred - gt, axis=-1).mean()
-            acc += f", mean err {err:.1f}px"
+        if name.startswith("JOPAT"):
+            acc = f": err {_num(score['error_px'], '.1f')} px, δ_avg {_num(score['average_position_accuracy'])}"
+            if "occlusion_accuracy" in score:
+                acc += f", vis. acc. {score['occlusion_accuracy']:.2f}"
         ax.set_title(name + acc, fontsize=9)
         ax.legend(fontsize=7, loc="lower left")
         ax.axis("off")

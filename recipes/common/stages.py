@@ -175,27 +175,72 @@ def baselines(cfg):
                                            random_episodes=cfg.eval.baseline_episodes)
 
 
+def held_out_windows(cfg, model_cfg):
+    """Every window (all anchors) of one held-out expert episode for each of the first
+    ``eval.track_episodes`` (default 1) seeds of ``eval.seeds``, with ground-truth tracks."""
+    from jopat_rl.data.windows import WindowSpec
+
+    seeds = [int(s) for s in cfg.eval.seeds][:int(cfg.eval.get("track_episodes", 1))]
+    with timeit("held_out_windows"):
+        return builders.held_out_windows(cfg.data.task, cfg.data.camera, model_cfg.image_size,
+                                         model_cfg.track_grid[0], cfg.data.steps, seeds, cfg.work_dir,
+                                         spec=WindowSpec.from_config(model_cfg))
+
+
+def track_metrics(cfg, model, windows=None) -> dict | None:
+    """Sampled-track metrics (:func:`~jopat_rl.evaluation.sampled_track_metrics`) of ``model`` on every
+    ``eval.track_every``-th (default 4) anchor of :func:`held_out_windows` (or of ``windows``); one
+    sample per window, seeded with ``cfg.seed``. ``None`` for a variant without tracks."""
+    from jopat_rl.evaluation import sampled_track_metrics
+
+    if not model.cfg.has_track:
+        return None
+    windows = held_out_windows(cfg, model.cfg) if windows is None else windows
+    every = int(cfg.eval.get("track_every", 4))
+    scored = windows[windows["step"] % every == 0]
+    with timeit("track_metrics"):
+        m = sampled_track_metrics(model, scored, generator=torch.Generator().manual_seed(int(cfg.seed)))
+    return {**m, "seeds": sorted(set(scored["seed"].tolist())), "every": every}
+
+
+def track_summary(m: dict | None) -> str:
+    """The report's one line on the sampled tracks (see :func:`~jopat_rl.evaluation.format_track_metrics`)."""
+    from jopat_rl.evaluation import format_track_metrics
+
+    if m is None:
+        return "tracks: none (this variant predicts no tracks)"
+    return f"tracks (held-out, {m['windows']} windows): {format_track_metrics(m)}"
+
+
 def write_report(cfg, run_dir: Path, model, results: dict, histories: dict, extra: dict | None = None,
                  video: bool = True) -> dict:
-    """metrics.json, loss_curves.png, success_table.md, tracks_heldout.png, rollout.mp4."""
+    """metrics.json (with ``track_metrics``), loss_curves.png, success_table.md, tracks_heldout.png,
+    track_error.png, rollout.mp4."""
     run_dir.mkdir(parents=True, exist_ok=True)
     files = {}
     files["loss_curves"] = str(report.plot_loss_curves(histories, run_dir / "loss_curves.png",
                                                        title=f"JOPAT tiny on {cfg.data.task}"))
-    table = report.success_table(results)
-    (run_dir / "success_table.md").write_text(
-        f"Held-out seeds {list(cfg.eval.seeds)}, {cfg.eval.max_steps} steps max per episode.\n\n{table}\n")
-    files["success_table"] = str(run_dir / "success_table.md")
+    tracks = None
     if model.cfg.has_track:
-        from jopat_rl.data.windows import WindowSpec
-
-        win = builders.held_out_window(cfg.data.task, cfg.data.camera, model.cfg.image_size, model.cfg.track_grid[0],
-                                       cfg.data.steps, seed=int(cfg.eval.seeds[0]), work_dir=cfg.work_dir,
-                                       anchor=int(cfg.eval.get("overlay_anchor", 10)),
-                                       spec=WindowSpec.from_config(model.cfg))
+        windows = held_out_windows(cfg, model.cfg)
+        tracks = track_metrics(cfg, model, windows)
+        first = windows[windows["seed"] == int(cfg.eval.seeds[0])]
+        win = first[min(int(cfg.eval.get("overlay_anchor", 10)), first.batch_size[0] - 1)]
         p = report.plot_track_overlay(model, win, run_dir / "tracks_heldout.png",
                                       title=f"{cfg.data.task}, held-out seed {cfg.eval.seeds[0]}")
         files["tracks_heldout"] = str(p)
+        files["track_error"] = str(report.plot_track_error(tracks, run_dir / "track_error.png",
+                                                           title=f"{cfg.data.task}, held-out seeds {tracks['seeds']}"))
+    table = report.success_table(results)
+    text = f"Held-out seeds {list(cfg.eval.seeds)}, {cfg.eval.max_steps} steps max per episode.\n\n{table}\n"
+    if tracks is not None:
+        every, size = tracks["every"], tracks["image_size"]
+        text += (f"\nSampled tracks of the EMA model on held-out expert windows (seeds {tracks['seeds']}, anchors "
+                 f"t = 0, {every}, {2 * every}, ..., one sample each); error on GT-visible points, TAP-Vid "
+                 f"δ_avg / OA / AJ with thresholds {tracks['thresholds_px']} px at {size}x{size} (1-16 px at "
+                 f"256x256):\n\n{report.track_table({'JOPAT (tiny, EMA)': tracks})}\n")
+    (run_dir / "success_table.md").write_text(text)
+    files["success_table"] = str(run_dir / "success_table.md")
     if video:
         factory = builders.make_eval_env_factory(model.cfg, cfg.data.camera, cfg.eval.max_steps)
         env = factory(task=cfg.data.task, seed=int(cfg.eval.seeds[0]))
@@ -208,6 +253,7 @@ def write_report(cfg, run_dir: Path, model, results: dict, histories: dict, extr
         "task": cfg.data.task,
         "eval_seeds": list(cfg.eval.seeds),
         "results": {k: v.as_dict() for k, v in results.items()},
+        "track_metrics": tracks,
         "train": {k: {"steps": len(h), "final_loss_mean_last50": (sum(r["loss"] for r in h[-50:]) / max(1, len(h[-50:])))
                       if h else None} for k, h in histories.items()},
         "timings_s": {k: round(v, 1) for k, v in timeit.todict(percall=False).items()},

@@ -31,8 +31,8 @@ def run(cfg) -> dict:
             metrics = stages.write_report(cfg, run_dir, model, results, {"finetune": res.history},
                                           extra={"data": data.info, **out}, video=bool(cfg.eval.video))
             print("\n".join(["", f"finetuned {out['steps']} steps from {cfg.init_from or 'scratch'}:",
-                             *stages.summary_lines(results)]))
-            out["results"] = metrics["results"]
+                             *stages.summary_lines(results), "  " + stages.track_summary(metrics["track_metrics"])]))
+            out["results"], out["track_metrics"] = metrics["results"], metrics["track_metrics"]
         else:
             from recipes.common.report import plot_loss_curves, write_json
 

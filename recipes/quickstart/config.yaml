@@ -64,6 +64,8 @@ eval:
   baseline_episodes: 10       # per seed, for the expert and the random policy
   num_envs: 1
   overlay_anchor: 10
+  track_episodes: 1           # held-out expert episodes (first eval.seeds) scored for track_metrics
+  track_every: 4              # score the tracks of every 4th anchor of those episodes
   video: true
 
 hydra:

@@ -58,8 +58,9 @@ def run(cfg) -> dict:
         f"JOPAT quickstart: {cfg.data.task}, held-out seeds {list(cfg.eval.seeds)}, "
         f"max {cfg.eval.max_steps} steps per episode",
         *stages.summary_lines(results),
+        f"  {stages.track_summary(metrics['track_metrics'])}",
         f"  wall time {wall / 60:.1f} min; run dir {run_dir}/ (metrics.json, loss_curves.png, success_table.md, "
-        f"tracks_heldout.png, rollout.mp4)",
+        f"tracks_heldout.png, track_error.png, rollout.mp4)",
         "=" * 78,
     ]
     print("\n".join(lines))
