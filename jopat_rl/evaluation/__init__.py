@@ -5,7 +5,9 @@
 * :mod:`.tables`   :func:`suite_table` (the paper's Table 1);
 * :mod:`.paired`   :func:`first_episodes`, one episode per env seed, so policies pair episode by episode;
 * :mod:`.statistics` hierarchical bootstrap over training seeds and episodes, paired differences,
-  the smallest detectable difference.
+  the smallest detectable difference;
+* :mod:`.track_quality` :func:`sampled_track_metrics`, the world model's sampled tracks scored
+  against ground truth on held-out windows (pixel error, TAP-Vid δ_avg / OA / AJ, no-motion reference).
 
 The fault wrapper lives with the envs (:class:`jopat_rl.envs.fault_guard.FaultGuard`) and the
 video writer with the loggers (:class:`jopat_rl.loggers.MP4Logger`).
@@ -16,7 +18,14 @@ from jopat_rl.evaluation.paired import EpisodeOutcome, first_episodes
 from jopat_rl.evaluation.results import EvalReport, TaskResult, wilson_interval
 from jopat_rl.evaluation.statistics import bootstrap_mean, minimum_detectable_difference, paired_difference
 from jopat_rl.evaluation.tables import TABLE1_COLUMNS, suite_table
+from jopat_rl.evaluation.track_quality import (
+    format_track_metrics,
+    no_motion_tracks,
+    sampled_track_metrics,
+    score_tracks,
+)
 
 __all__ = ["evaluate", "episode_stats", "EvalReport", "TaskResult", "wilson_interval", "TABLE1_COLUMNS",
            "suite_table", "first_episodes", "EpisodeOutcome", "bootstrap_mean", "paired_difference",
-           "minimum_detectable_difference"]
+           "minimum_detectable_difference", "sampled_track_metrics", "score_tracks", "no_motion_tracks",
+           "format_track_metrics"]

@@ -24,6 +24,7 @@ arms:
   no_visibility: {variant: no_visibility, pretrained: false}
   action_only: {variant: action_only, pretrained: false}
   joint_pretrained: {variant: joint, pretrained: true}
+select: []                   # run only these arms (empty: all), e.g. select=[joint,action_only]
 reference_arm: joint          # the paired differences are reference_arm minus every other arm
 
 model:
@@ -83,6 +84,7 @@ eval:
   num_envs: 10                # envs stepped together (one batched policy call per replanning step)
   max_steps: 150
   baselines: true             # scripted expert and random policy on the same episodes
+  track_every: 4              # sampled-track metrics on every 4th anchor of one held-out expert episode per task
 
 bootstrap:
   resamples: 10000

@@ -52,11 +52,34 @@ def evaluate_cell(cfg, policy_fn, env_factory, task: str, path: Path, meta: dict
     return done
 
 
+def track_metrics(cfg, model, seed: int) -> dict:
+    """Sampled-track metrics per task on held-out windows (every ``eval.track_every``-th anchor of the
+    expert episode of env seed ``eval.first_seed``), with the task's index for the task-conditioned model."""
+    import torch
+
+    from jopat_rl.data.windows import WindowSpec
+    from jopat_rl.evaluation import sampled_track_metrics
+    from jopat_rl.modules import task_index_of
+    from recipes.ablate import utils
+    from recipes.common import builders
+
+    out = {}
+    for task in utils.tasks(cfg):
+        w = builders.held_out_windows(task, cfg.data.camera, model.cfg.image_size, model.cfg.track_grid[0],
+                                      int(cfg.data.steps), [int(cfg.eval.first_seed)], cfg.work_dir,
+                                      spec=WindowSpec.from_config(model.cfg), every=int(cfg.eval.get("track_every", 4)))
+        if model.cfg.task_conditioning != "none":
+            w["task_index"] = task_index_of(model.cfg.task_names, [task] * w.batch_size[0])
+        out[task] = sampled_track_metrics(model, w, generator=torch.Generator().manual_seed(seed))
+    return out
+
+
 def run_job(cfg, data, arm: str, seed: int, run_dir: Path) -> bool:
     """Train and evaluate one (arm, seed) unless another live process holds it; True if it ran."""
     from recipes.ablate import utils
     from recipes.ablate.report import provenance
     from recipes.common import builders
+    from recipes.common.report import write_json
 
     folder = utils.job_dir(run_dir, arm, seed)
     with utils.claim(folder) as mine:
@@ -67,6 +90,9 @@ def run_job(cfg, data, arm: str, seed: int, run_dir: Path) -> bool:
         t0 = time.perf_counter()
         with timeit(f"train/{arm}"):
             model = train_arm(scfg, data, arm, cfg.arms[arm], folder)
+        if model.cfg.has_track and not (folder / "track_metrics.json").exists():
+            with timeit(f"track_metrics/{arm}"):
+                write_json(folder / "track_metrics.json", track_metrics(cfg, model, seed))
         factory = builders.make_eval_env_factory(model.cfg, cfg.data.camera, int(cfg.eval.max_steps))
         meta = {"arm": arm, "seed": seed, "variant": cfg.arms[arm].variant,
                 "pretrained": bool(cfg.arms[arm].pretrained), **provenance()}

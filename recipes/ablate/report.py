@@ -57,6 +57,34 @@ def load_baseline(cfg, run_dir: Path, name: str) -> torch.Tensor | None:
     return torch.tensor([[[bool(e["success"]) for e in c[:n]] for c in cells]])
 
 
+def _mean_leaves(items: list):
+    """Element-wise mean of nested dicts / lists of numbers (``None`` where any item has ``None``)."""
+    first = items[0]
+    if isinstance(first, dict):
+        return {k: _mean_leaves([it[k] for it in items]) for k in first}
+    if isinstance(first, list):
+        return [_mean_leaves([it[i] for it in items]) for i in range(len(first))]
+    if any(v is None or isinstance(v, (str, bool)) for v in items):
+        return first if all(v == first for v in items) else None
+    return sum(items) / len(items)
+
+
+def load_track_metrics(cfg, run_dir: Path, arm: str) -> dict | None:
+    """The arm's sampled-track metrics averaged over training seeds and tasks (None: no tracks or none yet)."""
+    import json
+
+    found = []
+    for seed in cfg.seeds:
+        p = utils.job_dir(run_dir, arm, int(seed)) / "track_metrics.json"
+        if p.exists():
+            found += list(json.loads(p.read_text()).values())
+    if not found:
+        return None
+    m = _mean_leaves(found)
+    m["windows"] = sum(f["windows"] for f in found)
+    return m
+
+
 def _pct(x: float) -> str:
     return f"{100 * x:.1f}"
 
@@ -90,7 +118,14 @@ def summarise(cfg, run_dir: Path) -> dict:
         x = load_baseline(cfg, run_dir, name)
         if x is not None:
             baselines[name] = {"mean": float(x.float().mean()), "per_task": x.float().mean(dim=(0, 2)).tolist()}
-    return {"arms": arms, "differences": diffs, "reference": ref, "baselines": baselines}
+    from jopat_rl import JOPATConfig
+
+    tracks = {}
+    for arm, spec in cfg.arms.items():
+        m = load_track_metrics(cfg, run_dir, arm)
+        if m is not None or not JOPATConfig.tiny(variant=spec.variant).has_track:
+            tracks[arm] = m  # None: the variant predicts no tracks
+    return {"arms": arms, "differences": diffs, "reference": ref, "baselines": baselines, "tracks": tracks}
 
 
 def table_text(cfg, s: dict) -> str:
@@ -116,6 +151,11 @@ def table_text(cfg, s: dict) -> str:
             out.append(f"| {arm} | {100 * d['difference']:+.1f} | [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}] | "
                        f"{100 * d['detectable']:.1f} | {len(d['seeds'])} |")
         out.append("")
+    if s["tracks"]:
+        from recipes.common.report import track_table
+
+        out += ["## Sampled tracks (held-out windows, mean over tasks and training seeds)", "",
+                track_table(s["tracks"]), ""]
     return "\n".join(out)
 
 
@@ -161,6 +201,7 @@ def write_report(cfg, run_dir: Path) -> dict:
     metrics = {
         "arms": {a: {k: v for k, v in r.items() if k != "success"} for a, r in s["arms"].items()},
         "differences": s["differences"], "reference_arm": s["reference"], "baselines": s["baselines"],
+        "track_metrics": s["tracks"],
         "budget": budget_text(cfg), "files": {"table": str(run_dir / "table.md"), "plot": str(png) if png else None},
         "config": OmegaConf.to_container(cfg, resolve=True), **provenance(),
     }

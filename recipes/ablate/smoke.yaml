@@ -3,10 +3,7 @@ defaults:
   - _self_
 run_dir: runs/ablate_smoke
 seeds: [0]
-arms:
-  joint: {variant: joint, pretrained: false}
-  action_only: {variant: action_only, pretrained: false}
-  joint_pretrained: {variant: joint, pretrained: true}
+select: [joint, action_only, joint_pretrained]
 model:
   depth: 1
 data:

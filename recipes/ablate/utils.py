@@ -68,8 +68,18 @@ def tasks(cfg) -> list[str]:
 
 
 def prepare(cfg):
-    """The config with ``model.task_names`` filled in (demo tasks, then video tasks) when empty."""
+    """The config with only the ``select``-ed arms (all when empty) and ``model.task_names`` filled in
+    (demo tasks, then video tasks) when empty."""
     cfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+    select = list(cfg.get("select") or [])
+    unknown = [a for a in select if a not in (cfg.get("arms") or {})]
+    if unknown:
+        from recipes.common.recipe_config import RecipeConfigError
+
+        raise RecipeConfigError(f"config error in recipes/ablate/config.yaml:\n  - select: {unknown} are not "
+                                f"arms; the arms are {list(cfg.get('arms') or {})}")
+    if select:
+        cfg.arms = {a: cfg.arms[a] for a in select}
     if cfg.model.get("task_conditioning", "none") != "none" and not cfg.model.get("task_names"):
         video = list(cfg.data.get("video_tasks") or [])
         cfg.model.task_names = tasks(cfg) + [t for t in video if t not in tasks(cfg)]
