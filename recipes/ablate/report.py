@@ -89,6 +89,11 @@ def _pct(x: float) -> str:
     return f"{100 * x:.1f}"
 
 
+def _seeds(arm: dict, seeds: list[int]) -> torch.Tensor:
+    """The arm's ``success`` rows of the given training seeds, in that order."""
+    return arm["success"][[arm["seeds"].index(s) for s in seeds]]
+
+
 def summarise(cfg, run_dir: Path) -> dict:
     from jopat_rl.evaluation import bootstrap_mean, paired_difference
 
@@ -111,8 +116,7 @@ def summarise(cfg, run_dir: Path) -> dict:
             common = sorted(set(r["seeds"]) & set(arms[ref]["seeds"]))
             if not common:
                 continue
-            pick = lambda a: a["success"][[a["seeds"].index(s) for s in common]]  # noqa: E731
-            diffs[arm] = {**paired_difference(pick(arms[ref]), pick(r), **boot), "seeds": common}
+            diffs[arm] = {**paired_difference(_seeds(arms[ref], common), _seeds(r, common), **boot), "seeds": common}
     baselines = {}
     for name in ("expert", "random"):
         x = load_baseline(cfg, run_dir, name)
