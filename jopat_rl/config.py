@@ -125,7 +125,8 @@ class JOPATConfig:
 
     @classmethod
     def tiny(cls, **overrides) -> JOPATConfig:
-        """Same structure, small enough to train on 2 CPU cores (64x64 frames, 10x10 query grid)."""
+        """Same structure, small enough to train on 2 CPU cores (64x64 frames, 10x10 query grid), with
+        the track parametrisation that samples right at this scale (displacements, x0 prediction)."""
         base = dict(
             image_size=64,
             action_dim=4,
@@ -135,6 +136,12 @@ class JOPATConfig:
             hidden_dim=128,
             num_heads=4,
             num_registers=4,
+            # Tracks as displacements from their query points, predicted as x0 ("sample"): the
+            # paper's epsilon prediction of absolute coordinates samples tracks 280x worse than
+            # holding the points still (docs/results.md, "Why sampled tracks were poor").
+            prediction_type={"track": "sample"},
+            track_coordinates="displacement",
+            clip_track=8.0,
         )
         base.update(overrides)
         return cls(**base)

@@ -66,7 +66,7 @@ CASES = [
     ("evaluate", ["checkpoint=/no/such.pt", "env.kind=gym"], "env.kind: expected one of"),
     ("ablate", ["arms.joint.variant=bogus"], "arms.joint.variant: expected one of"),
     ("ablate", ["reference_arm=warm"], "reference_arm: 'warm' is not one of the arms"),
-    ("ablate", ["eval.first_seed=0"], "must be held out"),
+    ("ablate", ["eval.layout_seed=0"], "must be held out"),
 ]
 
 

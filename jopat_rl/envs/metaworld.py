@@ -39,6 +39,7 @@ Example:
 
 from __future__ import annotations
 
+import functools
 from typing import Sequence
 
 import numpy as np
@@ -69,6 +70,17 @@ __all__ = ["MetaWorldEnv", "make_metaworld_env", "METAWORLD_CAMERAS"]
 
 METAWORLD_CAMERAS = ("topview", "corner", "corner2", "corner3", "corner4", "behindGripper", "gripperPOV")
 _STATE_DIM = 39
+
+
+@functools.lru_cache(maxsize=64)
+def _mt1(task: str, seed: int):
+    """``metaworld.MT1(task, seed=seed)``, built once per process: it samples its 50 layouts by
+    resetting a simulator 50 times (about 0.5 s), and it is read-only data afterwards (the env builds
+    its own simulator from ``train_classes`` and reads layouts from ``train_tasks``), so envs of the
+    same task and seed (an evaluation batch, a data collection) share it."""
+    import metaworld
+
+    return metaworld.MT1(task, seed=seed)
 
 
 class MetaWorldEnv(EnvBase):
@@ -117,8 +129,6 @@ class MetaWorldEnv(EnvBase):
         device: str | torch.device = "cpu",
         perturbations: Sequence = (),
     ):
-        import metaworld  # local import: the extra is optional
-
         super().__init__(device=device, batch_size=torch.Size([]))
         default_headless_gl()
         if camera not in METAWORLD_CAMERAS:
@@ -132,7 +142,7 @@ class MetaWorldEnv(EnvBase):
         self.use_sim_state = sim_state
         self.fast_render = fast_render
         try:
-            self._benchmark = metaworld.MT1(task, seed=seed)
+            self._benchmark = _mt1(task, seed)
         except (KeyError, ValueError) as err:
             raise ValueError(f"unknown Meta-World task {task!r}: {err}") from err
         self._tasks = list(self._benchmark.train_tasks)

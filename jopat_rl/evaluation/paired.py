@@ -1,10 +1,11 @@
-"""Paired evaluation: exactly the first episode of one env per seed, the envs stepped together.
+"""Paired evaluation: exactly the first episode of one env per episode id, the envs stepped together.
 
-:func:`first_episodes` runs ``env_factory(task=task, seed=s)`` for every ``s`` in ``seeds`` in one
-torchrl ``SerialEnv`` and a single ``rollout``, and keeps each env's *first* episode. Every seed
-therefore contributes one episode whatever the policy does, on the layout that seed draws, so two
-policies evaluated on the same seeds play the same episodes and their results pair episode by
-episode (the benchmark's paired differences rely on it).
+:func:`first_episodes` runs ``env_factory(task=task, **{key: i})`` for every episode id ``i`` (an env
+``seed`` by default, or e.g. a fixed ``layout``) in one torchrl ``SerialEnv`` and a single
+``rollout``, and keeps each env's *first* episode. Every id therefore contributes one episode
+whatever the policy does, on the layout that id selects, so two policies evaluated on the same ids
+play the same episodes and their results pair episode by episode (the benchmark's paired
+differences rely on it).
 
 This is why it is not :func:`~jopat_rl.evaluation.evaluate` with ``num_envs > 1``: a collector
 that asks for ``n`` complete trajectories keeps whichever finish first, so an env whose episodes
@@ -21,7 +22,7 @@ Example (state-only Meta-World with the scripted expert, about 3 s):
     >>> from jopat_rl.experts import make_metaworld_expert
     >>> eps = first_episodes(make_metaworld_expert("reach-v3"), partial(make_metaworld_env, pixels=False),
     ...                      "reach-v3", seeds=[100, 101, 102], max_steps=100)
-    >>> [e.seed for e in eps], all(e.success for e in eps)
+    >>> [e.episode for e in eps], all(e.success for e in eps)
     ([100, 101, 102], True)
 """
 
@@ -41,9 +42,9 @@ __all__ = ["EpisodeOutcome", "first_episodes"]
 
 @dataclass(frozen=True)
 class EpisodeOutcome:
-    """One evaluated episode: its env seed, whether it succeeded, and its length in steps."""
+    """One evaluated episode: its id (the env's seed or layout), whether it succeeded, its length in steps."""
 
-    seed: int
+    episode: int
     success: bool
     length: int
 
@@ -59,8 +60,8 @@ def _first_episode(success: torch.Tensor, done: torch.Tensor) -> tuple[bool, int
 
 
 def first_episodes(policy, env_factory: Callable[..., EnvBase], task: str | None, seeds: Sequence[int],
-                   max_steps: int, success_key=("next", SUCCESS)) -> list[EpisodeOutcome]:
-    """The first episode of ``env_factory(task=task, seed=s)`` for each ``s`` in ``seeds`` (module doc).
+                   max_steps: int, success_key=("next", SUCCESS), key: str = "seed") -> list[EpisodeOutcome]:
+    """The first episode of ``env_factory(task=task, **{key: i})`` for each id ``i`` in ``seeds`` (module doc).
 
     Args:
         policy: a TensorDict policy for the batched env (e.g. :func:`~jopat_rl.modules.make_jopat_policy`,
@@ -68,12 +69,14 @@ def first_episodes(policy, env_factory: Callable[..., EnvBase], task: str | None
         env_factory: ``env_factory(task=..., seed=...)`` (``task`` omitted when None) returning an env
             whose steps carry ``success_key``.
         max_steps: the rollout's length; an episode still running then is a failure of that length.
+        key: the factory's keyword the ids go to: ``"seed"``, or ``"layout"`` for a factory whose envs
+            share one seed (Meta-World: one ``MT1`` of 50 layouts, built once per process).
     """
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("first_episodes: seeds is empty")
     kwargs = {} if task is None else {"task": task}
-    env = SerialEnv(len(seeds), [partial(env_factory, seed=s, **kwargs) for s in seeds])
+    env = SerialEnv(len(seeds), [partial(env_factory, **{key: s}, **kwargs) for s in seeds])
     try:
         with torch.no_grad():
             td = env.rollout(max_steps, policy, break_when_any_done=False, break_when_all_done=True)

@@ -79,10 +79,10 @@ finetune:
   keep_last: 1
 
 eval:
-  episodes: 30                # per task, training seed and arm
-  first_seed: 1000            # episode i of every task is env seed first_seed + i (paired across arms)
+  episodes: 30                # per task, training seed and arm (at most 50)
+  layout_seed: 1000           # episode i of a task is layout i of MT1(task, seed=layout_seed), for every arm
   num_envs: 10                # envs stepped together (one batched policy call per replanning step)
-  max_steps: 150
+  max_steps: 120              # the expert needs 34-81 steps on these tasks
   baselines: true             # scripted expert and random policy on the same episodes
   track_every: 4              # sampled-track metrics on every 4th anchor of one held-out expert episode per task
 

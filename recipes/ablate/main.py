@@ -42,19 +42,20 @@ def evaluate_cell(cfg, policy_fn, env_factory, task: str, path: Path, meta: dict
     from recipes.ablate import utils
 
     done = utils.read_episodes(path)
-    todo = utils.episode_seeds(cfg)[len(done):]
+    todo = utils.episode_layouts(cfg)[len(done):]
     step = int(cfg.eval.num_envs)
     for i in range(0, len(todo), step):
         chunk = todo[i:i + step]
-        eps = first_episodes(policy_fn(len(chunk)), env_factory, task, chunk, int(cfg.eval.max_steps))
+        eps = first_episodes(policy_fn(len(chunk)), env_factory, task, chunk, int(cfg.eval.max_steps), key="layout")
         done += [e.as_dict() for e in eps]
         utils.write_episodes(path, done, meta)
     return done
 
 
 def track_metrics(cfg, model, seed: int) -> dict:
-    """Sampled-track metrics per task on held-out windows (every ``eval.track_every``-th anchor of the
-    expert episode of env seed ``eval.first_seed``), with the task's index for the task-conditioned model."""
+    """Sampled-track metrics per task on held-out windows (every ``eval.track_every``-th anchor of an
+    expert episode of ``MT1(task, seed=eval.layout_seed)``), with the task's index for the task-conditioned
+    model."""
     import torch
 
     from jopat_rl.data.windows import WindowSpec
@@ -66,7 +67,7 @@ def track_metrics(cfg, model, seed: int) -> dict:
     out = {}
     for task in utils.tasks(cfg):
         w = builders.held_out_windows(task, cfg.data.camera, model.cfg.image_size, model.cfg.track_grid[0],
-                                      int(cfg.data.steps), [int(cfg.eval.first_seed)], cfg.work_dir,
+                                      int(cfg.data.steps), [int(cfg.eval.layout_seed)], cfg.work_dir,
                                       spec=WindowSpec.from_config(model.cfg), every=int(cfg.eval.get("track_every", 4)))
         if model.cfg.task_conditioning != "none":
             w["task_index"] = task_index_of(model.cfg.task_names, [task] * w.batch_size[0])
@@ -93,7 +94,8 @@ def run_job(cfg, data, arm: str, seed: int, run_dir: Path) -> bool:
         if model.cfg.has_track and not (folder / "track_metrics.json").exists():
             with timeit(f"track_metrics/{arm}"):
                 write_json(folder / "track_metrics.json", track_metrics(cfg, model, seed))
-        factory = builders.make_eval_env_factory(model.cfg, cfg.data.camera, int(cfg.eval.max_steps))
+        factory = builders.make_eval_env_factory(model.cfg, cfg.data.camera, int(cfg.eval.max_steps),
+                                                 layout_seed=int(cfg.eval.layout_seed))
         meta = {"arm": arm, "seed": seed, "variant": cfg.arms[arm].variant,
                 "pretrained": bool(cfg.arms[arm].pretrained), **provenance()}
         for task in utils.tasks(cfg):
@@ -117,7 +119,8 @@ def run_baselines(cfg, run_dir: Path) -> None:
     from recipes.ablate import utils
     from recipes.ablate.report import provenance
 
-    factory = partial(make_metaworld_env, pixels=False, max_steps=int(cfg.eval.max_steps))
+    factory = partial(make_metaworld_env, seed=int(cfg.eval.layout_seed), pixels=False,
+                      max_steps=int(cfg.eval.max_steps))
     for name in ("expert", "random"):
         for task in utils.tasks(cfg):
             def policy_fn(n, task=task, name=name):

@@ -170,8 +170,8 @@ def budget_text(cfg) -> str:
             f"action-free videos: {d.videos_per_task} each of {list(d.video_tasks)} (used by pretrained arms). "
             f"Arms: {arms}. Training seeds {list(cfg.seeds)}; pretraining {cfg.pretrain.steps} x "
             f"{cfg.pretrain.batch_size}; finetuning {cfg.finetune.steps} x {cfg.finetune.batch_size}. Evaluation: "
-            f"{cfg.eval.episodes} held-out episodes per task, seed and arm (env seeds {cfg.eval.first_seed}.."
-            f"{int(cfg.eval.first_seed) + int(cfg.eval.episodes) - 1}, the same for every arm), at most "
+            f"{cfg.eval.episodes} held-out episodes per task, seed and arm (layouts 0..{int(cfg.eval.episodes) - 1} "
+            f"of MT1(task, seed={cfg.eval.layout_seed}), the same for every arm), at most "
             f"{cfg.eval.max_steps} steps. Intervals: {cfg.bootstrap.resamples} bootstrap resamples over training "
             f"seeds and episodes.")
 

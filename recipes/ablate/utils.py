@@ -49,15 +49,13 @@ def validate(cfg) -> None:
     checks.check_data(c, need_demos=True, need_video=need_video)
     checks.check_stage(c, "pretrain")
     checks.check_stage(c, "finetune")
-    c.integer("eval.episodes", 1)
-    c.integer("eval.first_seed", 0)
+    c.integer("eval.episodes", 1, 50)  # MT1 has 50 layouts per seed
+    c.integer("eval.layout_seed", 0)
     c.integer("eval.num_envs", 1)
     c.integer("eval.max_steps", 1)
-    first, n = c.get("eval.first_seed", None), c.get("eval.episodes", None)
-    dseed = c.get("data.seed", None)
-    if None not in (first, n, dseed) and first <= dseed < first + n:
-        c.add(f"eval.first_seed: episodes use env seeds {first}..{first + n - 1}, which contain the demo seed "
-              f"data.seed={dseed}; evaluation layouts must be held out")
+    if c.get("eval.layout_seed", None) is not None and c.get("eval.layout_seed") == c.get("data.seed", None):
+        c.add(f"eval.layout_seed: {c.get('eval.layout_seed')} is the demo seed data.seed; evaluation layouts "
+              f"must be held out")
     c.integer("bootstrap.resamples", 100)
     c.raise_if_any()
 
@@ -110,8 +108,9 @@ def job_dir(run_dir: Path, arm: str, seed: int) -> Path:
     return Path(run_dir) / arm / f"seed{seed}"
 
 
-def episode_seeds(cfg) -> list[int]:
-    return [int(cfg.eval.first_seed) + i for i in range(int(cfg.eval.episodes))]
+def episode_layouts(cfg) -> list[int]:
+    """Episode ``i`` of every task plays layout ``i`` of ``MT1(task, seed=eval.layout_seed)``."""
+    return list(range(int(cfg.eval.episodes)))
 
 
 # --- claiming work -------------------------------------------------------------------------------
