@@ -1,8 +1,12 @@
 """Overfitting one fixed batch with the tiny preset: the loss falls, samples hit the targets.
 
-Tolerance: 10-step DDIM samples from the trained model must be within a mean absolute error
-of 0.15 of the target actions, in the normalised [-1, 1] action range (7.5% of the range).
-A typical run reaches about 0.05.
+Tolerances, for 10-step DDIM samples from the trained model:
+
+* actions: a mean absolute error under 0.15 of the targets in the normalised [-1, 1] action range
+  (7.5% of the range); a typical run reaches about 0.05;
+* tracks: a mean error under 1 px (on the 64 px frame) on the points visible in the ground truth.
+  The synthetic tracks move the whole grid at a per-sample velocity, up to 10 px over the horizon,
+  so holding the points still scores several pixels.
 """
 
 import math
@@ -15,6 +19,7 @@ from jopat_rl.modules import JOPATWorldModel
 from jopat_rl.objectives import JOPATLoss
 
 ACTION_TOLERANCE = 0.15
+TRACK_TOLERANCE_PX = 1.0
 STEPS = 1000
 
 
@@ -54,3 +59,8 @@ def test_overfit_fixed_batch():
     assert normalised_error.mean() < ACTION_TOLERANCE, f"mean abs action error {normalised_error.mean():.3f}"
     sampled_vis = ((sample["visibility"] > 0) == batch["visibility"]).float().mean()
     assert sampled_vis > 0.95, f"visibility accuracy of the sampled tracks {sampled_vis:.3f}"
+    visible = batch["visibility"]
+    track_error = (sample["track"] - batch["tracks"]).norm(dim=-1)[visible].mean()
+    still = batch["tracks"][:, :1].expand_as(batch["tracks"])  # the first step held: a no-motion guess
+    assert (still - batch["tracks"]).norm(dim=-1)[visible].mean() > 3 * TRACK_TOLERANCE_PX  # the test can fail
+    assert track_error < TRACK_TOLERANCE_PX, f"mean sampled-track error on visible points {track_error:.2f} px"
