@@ -65,6 +65,7 @@ def _machine() -> str:
 
 
 def study_config(args, arm: str):
+    """The quickstart's config with this arm's model settings and the study's budget."""
     base = OmegaConf.load(Path("recipes/quickstart/config.yaml"))
     base.pop("hydra", None)
     cfg = OmegaConf.merge(base, {
@@ -86,10 +87,18 @@ def train_arm(args, arm: str, data):
     return ft, time.perf_counter() - t0
 
 
+def _scores(m: dict) -> dict:
+    """The numbers the table shows, from a :func:`~jopat_rl.evaluation.sampled_track_metrics` result."""
+    return {"error_px": m["model"]["error_px"], "delta_avg": m["model"]["average_position_accuracy"],
+            "aj": m["model"].get("average_jaccard"), "motion_px": m["model"]["motion_px"],
+            "no_motion_error_px": m["no_motion"]["error_px"], "gt_motion_px": m["gt_motion_px"],
+            "windows": m["windows"]}
+
+
 def run_arm(args, arm: str, data) -> dict:
     from jopat_rl.atomic import atomic_write_text
     from jopat_rl.evaluation import sampled_track_metrics
-    from recipes.common import builders, stages
+    from recipes.common import stages
 
     out = Path(args.out) / arm / "result.json"
     if out.exists():
@@ -98,12 +107,15 @@ def run_arm(args, arm: str, data) -> dict:
     t0 = time.perf_counter()
     ft, train_s = train_arm(args, arm, data)
     model = ft.sampling_model.eval()
-    windows = builders.held_out_windows(cfg, model.cfg)
+    windows = stages.held_out_windows(cfg, model.cfg)
+    windows = windows[windows["step"] % 4 == 0]
     tracks = {}
-    for n in STEP_COUNTS:
-        m = model.with_sampling(num_inference_steps=n)
-        tracks[str(n)] = sampled_track_metrics(m, windows, generator=torch.Generator().manual_seed(0))
-    rep = stages.evaluate_model(cfg, model)
+    for clip in (None, ARMS[arm]["clip_track"]):
+        for n in STEP_COUNTS:
+            m = model.with_sampling(num_inference_steps=n, clip_track=clip)
+            res = sampled_track_metrics(m, windows, generator=torch.Generator().manual_seed(0))
+            tracks[f"{n} steps, clip {clip}"] = _scores(res)
+    rep = stages.evaluate_model(cfg, model)  # the config's 10 steps, with the arm's clip
     result = {
         "arm": arm, "overrides": ARMS[arm], "steps": args.steps, "tracks": tracks,
         "success": rep.as_dict(), "train_seconds": round(train_s, 1),
@@ -115,21 +127,50 @@ def run_arm(args, arm: str, data) -> dict:
     return result
 
 
+def action_errors(args) -> str:
+    """Mean absolute error (normalised units) of sampled action chunks against the expert's, on every
+    2nd anchor of the held-out seed-100 and seed-101 episodes, 3 sampling seeds, per trained arm."""
+    from jopat_rl.training.checkpoint import load_world_model
+    from recipes.common import stages
+
+    row, windows = {}, None
+    for arm in args.arms:
+        ckpt = sorted((Path(args.out) / arm / "checkpoints").glob("*.pt"))[-1]
+        model = load_world_model(ckpt, use_ema=True).eval()
+        if windows is None:
+            cfg = study_config(args, arm)
+            cfg.eval.track_episodes = 2
+            windows = stages.held_out_windows(cfg, model.cfg)
+            windows = windows[windows["step"] % 2 == 0]
+        norm, mask, errs = model.action_norm.normalize, windows["action_mask"], []
+        for s in range(3):
+            out = model.predict(windows["pixels_history"], generator=torch.Generator().manual_seed(s))
+            errs.append((norm(out["action"]) - norm(windows["action_chunk"])).abs()[mask].mean().item())
+        row[arm] = sum(errs) / len(errs)
+    return (f"Action MAE on {windows.batch_size[0]} held-out windows:\n\n| arm | " + " | ".join(row) + " |\n|---|"
+            + "---:|" * len(row) + "\n| action MAE | " + " | ".join(f"{v:.3f}" for v in row.values()) + " |")
+
+
 def table(results: list[dict]) -> str:
-    head = ("| arm | track prediction | coordinates | x0 clip | error 10 / 25 / 100 steps (px) | "
-            "no-motion (px) | δ_avg (10 steps) | jitter pred / GT (px/step) | success |")
+    head = ("| arm | track prediction | coordinates | error, no clip: 10 / 25 / 100 steps (px) | "
+            "error, x0 clip: 10 / 25 / 100 steps (px) | δ_avg | AJ | motion pred / GT (px/step) | success |")
     lines = [head, "|" + "---|" * 9]
     for r in results:
         o, t = r["overrides"], r["tracks"]
         pt = o["prediction_type"] if isinstance(o["prediction_type"], str) else o["prediction_type"]["track"]
-        errs = " / ".join(f"{t[str(n)]['error_px']:.2f}" for n in STEP_COUNTS)
+        clip = o["clip_track"]
+        plain = " / ".join(f"{t[f'{n} steps, clip None']['error_px']:.2f}" for n in STEP_COUNTS)
+        clipped = " / ".join(f"{t[f'{n} steps, clip {clip}']['error_px']:.2f}" for n in STEP_COUNTS)
+        ref = t[f"10 steps, clip {clip}"]
         s = r["success"]
         lo, hi = s["ci95"]
         lines.append(
-            f"| {r['arm']} | {pt} | {o['track_coordinates']} | {o['clip_track']} | {errs} | "
-            f"{t['10']['no_motion']['error_px']:.2f} | {t['10']['delta_avg']:.2f} | "
-            f"{t['10']['pred_motion_px']:.2f} / {t['10']['gt_motion_px']:.2f} | "
+            f"| {r['arm']} | {pt} | {o['track_coordinates']} | {plain} | {clipped} (±{clip}) | "
+            f"{ref['delta_avg']:.2f} | {ref['aj']:.2f} | {ref['motion_px']:.2f} / {ref['gt_motion_px']:.2f} | "
             f"{s['successes']}/{s['episodes']} [{100 * lo:.0f}, {100 * hi:.0f}]% |")
+    first = results[0]["tracks"]["10 steps, clip None"]
+    lines.append(f"\nNo-motion reference (every point held at its query): {first['no_motion_error_px']:.2f} px; "
+                 f"{first['windows']} held-out windows.")
     return "\n".join(lines)
 
 
@@ -142,6 +183,7 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=10, help="per held-out seed (2 seeds)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--train-only", action="store_true", help="train (or resume) every arm, evaluate nothing")
+    p.add_argument("--action-errors", action="store_true", help="the trained arms' held-out action error only")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     from recipes.common import stages
@@ -149,6 +191,13 @@ def main(argv=None):
     unknown = [a for a in args.arms if a not in ARMS]
     if unknown:
         p.error(f"unknown arms {unknown}; known: {list(ARMS)}")
+    if args.action_errors:
+        print(action_errors(args))
+        return
+    done = [Path(args.out) / a / "result.json" for a in args.arms]
+    if not args.train_only and all(p.exists() for p in done):  # nothing to train or score: just the table
+        print(table([json.loads(p.read_text()) for p in done]))
+        return
     data = stages.make_data(study_config(args, args.arms[0]), videos=False, batch_size=16, progress=False)
     if args.train_only:
         for arm in args.arms:
