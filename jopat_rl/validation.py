@@ -32,8 +32,21 @@ def check_uint8(key: str, x: torch.Tensor) -> None:
         raise TypeError(f"key {key!r}: expected dtype torch.uint8 (RGB 0-255), got {x.dtype}")
 
 
-def check_finite(key: str, x: torch.Tensor) -> None:
-    if x.is_floating_point() and not torch.isfinite(x).all():
+def check_finite(key: str, x: torch.Tensor, valid: torch.Tensor | None = None) -> None:
+    """Raise ``ValueError`` naming ``key`` and the count if ``x`` holds NaN or inf.
+
+    ``valid`` (bool, e.g. ``[B]``, broadcast from the left) limits the check to those entries,
+    as ``check_finite(key, x[valid])`` would, without the boolean indexing: that gathers a copy
+    and waits for the mask's count on the host. Either way one host sync, the test itself; the
+    message (computed only on failure) describes ``x[valid]``.
+    """
+    if not x.is_floating_point():
+        return
+    finite = torch.isfinite(x)
+    if valid is not None:
+        finite = finite | ~valid.reshape(valid.shape + (1,) * (x.ndim - valid.ndim))
+    if not finite.all():
+        x = x if valid is None else x[valid]
         bad = (~torch.isfinite(x)).sum().item()
         raise ValueError(f"key {key!r}: {bad} of {x.numel()} values are NaN or inf (shape {list(x.shape)})")
 

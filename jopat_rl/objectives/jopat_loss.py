@@ -176,7 +176,7 @@ class JOPATLoss(LossModule):
         action = require(td, k.action_chunk)
         action_free = _optional_mask(td, k.is_action_free, (b,), action.device, default=False)
         # Action-free samples may hold NaN placeholders; only labelled actions must be finite.
-        check_finite(str(k.action_chunk), action[~action_free])
+        check_finite(str(k.action_chunk), action, valid=~action_free)
         action = torch.where(action_free[:, None, None], torch.zeros_like(action), action)
         x0["action"] = model.action_norm.normalize(action.float())
         action_mask = _optional_mask(td, k.action_mask, (b, cfg.action_horizon), action.device)
@@ -225,7 +225,9 @@ class JOPATLoss(LossModule):
                 t = torch.where(action_free, torch.full_like(t, sampler.num_train_timesteps - 1), t)
             noisy[m] = sampler.add_noise(x0[m], eps, t)
             noise[m], timesteps[m] = eps, t
-        keep = {"action": ~action_free} if action_free.any() else None
+        # Without an is_action_free entry no sample is action-free: no mask. With it the mask is
+        # passed as is (all-False gives bitwise the result of none), not after a host sync on .any().
+        keep = None if tensordict.get(k.is_action_free, None) is None else {"action": ~action_free}
         pred = model.denoise(noisy, timesteps, cond, keep=keep)
 
         w = {"action": cfg.lambda_action, "latent": cfg.lambda_latent, "track": cfg.lambda_track}
