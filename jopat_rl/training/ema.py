@@ -74,12 +74,13 @@ class EMA(nn.Module):
         model = unwrap_model(model)
         d = ema_decay_at(self.num_updates, self.decay)
         ema_params = dict(self.module.named_parameters())
-        for name, p in model.named_parameters():
-            e = ema_params[name]
-            if p.dtype.is_floating_point:
-                e.lerp_(p.detach(), 1.0 - d)
-            else:
-                e.copy_(p)
+        floats, others = _pairs_by_kind(ema_params, model.named_parameters())
+        if floats[0]:
+            # One foreach call instead of a Python-level lerp_ per tensor (~100 in the tiny preset):
+            # the same arithmetic, bitwise equal, with less dispatch per step (docs/performance.md).
+            torch._foreach_lerp_(floats[0], floats[1], 1.0 - d)
+        for e, p in zip(*others):
+            e.copy_(p)
         ema_buffers = dict(self.module.named_buffers())
         for name, b in model.named_buffers():
             ema_buffers[name].copy_(b)
@@ -93,3 +94,13 @@ class EMA(nn.Module):
 
     def forward(self, *args, **kwargs):
         return self.module(*args, **kwargs)
+
+
+def _pairs_by_kind(ema_params: dict, named_params) -> tuple[tuple[list, list], tuple[list, list]]:
+    """``((ema, online) floating-point tensors, (ema, online) others)``, matched by name."""
+    floats, others = ([], []), ([], [])
+    for name, p in named_params:
+        kind = floats if p.dtype.is_floating_point else others
+        kind[0].append(ema_params[name])
+        kind[1].append(p.detach())
+    return floats, others
