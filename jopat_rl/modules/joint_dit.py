@@ -65,6 +65,25 @@ def mul_add(input: torch.Tensor, t1: torch.Tensor, t2: torch.Tensor) -> torch.Te
     return input + t1 * t2
 
 
+def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, attn_mask: torch.Tensor | None = None,
+              dropout_p: float = 0.0) -> torch.Tensor:
+    """``F.scaled_dot_product_attention``; bf16 inputs that need gradients on the CPU run it in fp32.
+
+    PyTorch's CPU flash-attention backward in bf16 is ~4x slower than in fp32 at the tiny
+    preset's sizes (79 tokens, 4 heads of 32: 18.8 against 4.5 ms forward + backward, one
+    thread, AMX Xeon, torch 2.14), which undid bf16 autocast's gain on the GEMMs. At the paper
+    size (473 tokens, 12 heads of 64) bf16 would be faster (42 against 52 ms at batch 2), but
+    CPU training is the tiny preset's. Inference (no gradient) keeps bf16, whose forward is the
+    faster one. The output returns in ``q``'s dtype.
+    """
+    if q.dtype == torch.bfloat16 and q.device.type == "cpu" and q.requires_grad:
+        with torch.autocast("cpu", enabled=False):
+            a = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=attn_mask,
+                                               dropout_p=dropout_p)
+        return a.to(q.dtype)
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=dropout_p)
+
+
 class DiTBlock(nn.Module):
     """Pre-norm transformer block with AdaLN-Zero (shift, scale, gate for attention and MLP).
 
@@ -124,9 +143,7 @@ class DiTBlock(nn.Module):
         b, n, d = x.shape
         h = fma(shift1, F.layer_norm(x, (d,), eps=_LN_EPS), scale1)  # modulate: x * (1 + scale) + shift
         q, k, v = F.linear(h, w[0], w[1]).view(b, n, 3, self.num_heads, d // self.num_heads).permute(2, 0, 3, 1, 4)
-        a = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
-        )
+        a = attention(q, k, v, attn_mask, self.dropout if self.training else 0.0)
         x = fma(x, gate1, F.linear(a.transpose(1, 2).reshape(b, n, d), w[2], w[3]))  # gated residual
         h = fma(shift2, F.layer_norm(x, (d,), eps=_LN_EPS), scale2)
         h = F.linear(F.gelu(F.linear(h, w[4], w[5]), approximate=_GELU_APPROXIMATE), w[6], w[7])  # self.mlp
@@ -277,4 +294,4 @@ class JointDiT(nn.Module):
         return {m: x[:, self.slices[m]] for m in self.modalities}
 
 
-__all__ = ["JointDiT", "DiTBlock", "TokenConstants", "TimestepEmbedder", "sinusoidal_embedding"]
+__all__ = ["JointDiT", "DiTBlock", "TokenConstants", "TimestepEmbedder", "attention", "sinusoidal_embedding"]
