@@ -9,6 +9,7 @@ One concept per module:
 * :mod:`.seeding`      seeds and RNG states
 * :mod:`.distributed`  torchrun + DistributedDataParallel (NCCL / gloo)
 * :mod:`.trainer`      the loop (:func:`train`)
+* :mod:`.speed`        how a step runs: precision, AdamW implementation, compilation
 """
 
 from jopat_rl.training.checkpoint import CheckpointManager, load_world_model

@@ -8,6 +8,9 @@ already holds a checkpoint and ``cfg.resume`` is true, training continues from i
 EMA, optimizer, LR schedule, RNG states and the loss history are restored, so on the CPU with
 a fixed seed the resumed run produces exactly the losses of an uninterrupted one
 (``tests/test_training_resume.py`` kills a run with ``SIGKILL`` and checks this).
+
+How a step runs is set by ``TrainConfig.precision`` (fp32, bf16 autocast or ``auto``),
+``adamw_impl`` (fused by default) and ``compile`` (:mod:`jopat_rl.training.speed`).
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from jopat_rl.training.ema import EMA
 from jopat_rl.training.history import LossHistory
 from jopat_rl.training.schedules import SCHEDULES, make_lr_schedule
 from jopat_rl.training.seeding import seed_everything
+from jopat_rl.training.speed import ADAMW_IMPLS, PRECISIONS, autocast, autocast_dtype, compiled_dit, make_adamw
 
 __all__ = ["TrainConfig", "TrainResult", "train"]
 
@@ -74,6 +78,10 @@ class TrainConfig:
     keep_last: int = 2
     seed: int = 0
     resume: bool = True
+    # How a step runs (jopat_rl/training/speed.py; measured in docs/performance.md):
+    precision: str = "fp32"  # "fp32", "bf16" (autocast of forward + loss) or "auto" (bf16 where native)
+    adamw_impl: str = "fused"  # "fused", "foreach" or "for_loop" (the last two: bitwise equal)
+    compile: bool = False  # torch.compile the DiT while training (compile time: tens of seconds)
 
     @classmethod
     def paper_pretrain(cls, world_size: int = 1, **overrides) -> TrainConfig:
@@ -116,6 +124,12 @@ class TrainConfig:
             yield f"grad_clip={self.grad_clip} must be >= 0"
         if self.log_every < 1 or self.ckpt_every < 0 or self.keep_last < 1:
             yield f"need log_every >= 1, ckpt_every >= 0, keep_last >= 1 (got {self.log_every}, {self.ckpt_every}, {self.keep_last})"
+        if self.precision not in PRECISIONS:
+            yield f"precision={self.precision!r} must be one of {PRECISIONS}"
+        if self.adamw_impl not in ADAMW_IMPLS:
+            yield f"adamw_impl={self.adamw_impl!r} must be one of {ADAMW_IMPLS}"
+        if not isinstance(self.compile, bool):
+            yield f"compile={self.compile!r} must be true or false"
 
     def validate(self, where: str = "train") -> TrainConfig:
         errors = list(self.problems())
@@ -150,6 +164,14 @@ class TrainResult:
         return self.ema.module
 
 
+def step_scalars(total: torch.Tensor, terms: dict[str, torch.Tensor]) -> dict[str, float]:
+    """``{"loss": total, **terms}`` as Python floats through one ``tolist()``: one host sync per
+    step instead of one per value (each ``float(t)`` waits for the device)."""
+    names = ["loss", *terms]
+    values = torch.stack([total.detach().float(), *(v.detach().float().reshape(()) for v in terms.values())])
+    return dict(zip(names, values.tolist()))
+
+
 def train(model: nn.Module, sample_batch: Callable[[], object], cfg: TrainConfig, run_dir: str | os.PathLike, *,
           name: str = "train", logger=None, dist_info: DistInfo = DistInfo(), recipe_config: dict | None = None,
           progress: bool = True, loss_module: nn.Module | None = None) -> TrainResult:
@@ -164,7 +186,9 @@ def train(model: nn.Module, sample_batch: Callable[[], object], cfg: TrainConfig
     run_dir = Path(run_dir)
     seed_everything(cfg.seed + dist_info.rank)
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=tuple(cfg.betas))
+    device = params[0].device
+    amp_dtype = autocast_dtype(cfg.precision, device)
+    opt = make_adamw(params, cfg.adamw_impl, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=tuple(cfg.betas))
     sched = make_lr_schedule(opt, cfg.schedule, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
     ema = EMA(model, cfg.ema_decay)
     mgr = CheckpointManager(run_dir / "checkpoints", keep_last=cfg.keep_last)
@@ -191,39 +215,40 @@ def train(model: nn.Module, sample_batch: Callable[[], object], cfg: TrainConfig
     t0 = time.perf_counter()
     bar = tqdm(range(start, cfg.steps), desc=name, unit="step", disable=not (progress and dist_info.is_main),
                initial=start, total=cfg.steps, mininterval=2.0)
-    for step in bar:
-        with timeit(f"{name}/sample"):
-            batch = sample_batch()
-        if cfg.batch_size is not None and batch.numel() != cfg.batch_size:
-            raise ValueError(f"[{name}] step {step}: the sampler returned {batch.numel()} samples, but "
-                             f"batch_size={cfg.batch_size}; build the sampler with the stage's batch_size")
-        with timeit(f"{name}/forward"):
-            total, terms = loss_fn(batch)
-        if not torch.isfinite(total):
-            raise FloatingPointError(f"[{name}] step {step}: loss is {float(total)}; terms "
-                                     f"{ {k: float(v) for k, v in terms.items()} }")
-        with timeit(f"{name}/backward"):
-            lr = opt.param_groups[0]["lr"]
-            opt.zero_grad(set_to_none=True)
-            total.backward()
-            gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip) if cfg.grad_clip > 0 else torch.tensor(0.0)
-            opt.step()
-            sched.step()
-            ema.update(model)
-        row = {"step": step + 1, "loss": float(total.detach()), "lr": lr, "grad_norm": float(gnorm)}
-        row.update({k: float(v) for k, v in terms.items()})
-        row = all_reduce_mean(row, dist_info) | {"step": step + 1}
-        history.append(row)
-        if dist_info.is_main and ((step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps):
-            bar.set_postfix(loss=f"{row['loss']:.3f}", lr=f"{row['lr']:.1e}")
-            if logger is not None:
-                for k, v in row.items():
-                    if k != "step" and math.isfinite(v):
-                        logger.log_scalar(f"{name}/{k}", v, step=step + 1)
-                for k, v in timeit.todict(percall=True).items():
-                    logger.log_scalar(f"{name}/time/{k.split('/')[-1]}_s", float(v), step=step + 1)
-        if cfg.ckpt_every and (step + 1) % cfg.ckpt_every == 0 and step + 1 < cfg.steps:
-            last_ckpt = checkpoint(step + 1)
+    with compiled_dit(model, cfg.compile):
+        for step in bar:
+            with timeit(f"{name}/sample"):
+                batch = sample_batch()
+            if cfg.batch_size is not None and batch.numel() != cfg.batch_size:
+                raise ValueError(f"[{name}] step {step}: the sampler returned {batch.numel()} samples, but "
+                                 f"batch_size={cfg.batch_size}; build the sampler with the stage's batch_size")
+            with timeit(f"{name}/forward"), autocast(device, amp_dtype):
+                total, terms = loss_fn(batch)
+            values = step_scalars(total, terms)  # the step's one host sync before the backward pass
+            if not math.isfinite(values["loss"]):
+                raise FloatingPointError(f"[{name}] step {step}: loss is {values['loss']}; terms "
+                                         f"{ {k: v for k, v in values.items() if k != 'loss'} }")
+            with timeit(f"{name}/backward"):
+                lr = opt.param_groups[0]["lr"]
+                opt.zero_grad(set_to_none=True)
+                total.backward()
+                gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip) if cfg.grad_clip > 0 else torch.tensor(0.0)
+                opt.step()
+                sched.step()
+                ema.update(model)
+            row = {"step": step + 1, "loss": values.pop("loss"), "lr": lr, "grad_norm": float(gnorm)} | values
+            row = all_reduce_mean(row, dist_info) | {"step": step + 1}
+            history.append(row)
+            if dist_info.is_main and ((step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps):
+                bar.set_postfix(loss=f"{row['loss']:.3f}", lr=f"{row['lr']:.1e}")
+                if logger is not None:
+                    for k, v in row.items():
+                        if k != "step" and math.isfinite(v):
+                            logger.log_scalar(f"{name}/{k}", v, step=step + 1)
+                    for k, v in timeit.todict(percall=True).items():
+                        logger.log_scalar(f"{name}/time/{k.split('/')[-1]}_s", float(v), step=step + 1)
+            if cfg.ckpt_every and (step + 1) % cfg.ckpt_every == 0 and step + 1 < cfg.steps:
+                last_ckpt = checkpoint(step + 1)
     seconds = time.perf_counter() - t0
     if start < cfg.steps or mgr.latest() is None:
         last_ckpt = checkpoint(cfg.steps)

@@ -44,6 +44,9 @@ pretrain:
   log_every: 10
   ckpt_every: 0
   keep_last: 1
+  precision: fp32             # fp32 | bf16 | auto (bf16 where native: ~1.3x on an AMX CPU, docs/performance.md)
+  adamw_impl: fused           # fused | foreach | for_loop (the last two: bitwise the loop of a8a419c)
+  compile: false              # torch.compile the DiT while training: faster steps after ~4 s (warm cache) to ~70 s of compiling
 
 finetune:
   steps: 600
@@ -61,6 +64,9 @@ finetune:
   log_every: 10
   ckpt_every: 0
   keep_last: 1
+  precision: fp32             # fp32 | bf16 | auto (bf16 where native: ~1.3x on an AMX CPU, docs/performance.md)
+  adamw_impl: fused           # fused | foreach | for_loop (the last two: bitwise the loop of a8a419c)
+  compile: false              # torch.compile the DiT while training: faster steps after ~4 s (warm cache) to ~70 s of compiling
 
 eval:
   seeds: [100, 101]

@@ -6,9 +6,10 @@ from jopat_rl.config import VARIANTS
 from jopat_rl.envs.metaworld import METAWORLD_CAMERAS
 from jopat_rl.loggers import LOGGERS, check_logger_available
 from jopat_rl.training.schedules import SCHEDULES
+from jopat_rl.training.speed import ADAMW_IMPLS, PRECISIONS
 
 _TRAIN_KEYS = ("steps", "batch_size", "lr", "weight_decay", "betas", "schedule", "warmup_steps", "min_lr_ratio",
-               "grad_clip", "ema_decay", "log_every", "ckpt_every", "keep_last")
+               "grad_clip", "ema_decay", "log_every", "ckpt_every", "keep_last", "precision", "adamw_impl", "compile")
 
 
 def check_common(c) -> None:
@@ -76,6 +77,13 @@ def check_stage(c, name: str) -> None:
     c.number(f"{name}.grad_clip", 0)
     c.integer(f"{name}.ckpt_every", 0)
     c.integer(f"{name}.keep_last", 1)
+    # How a step runs: optional (TrainConfig's defaults), checked where given.
+    if "precision" in stage:
+        c.choice(f"{name}.precision", PRECISIONS)
+    if "adamw_impl" in stage:
+        c.choice(f"{name}.adamw_impl", ADAMW_IMPLS)
+    if "compile" in stage and not isinstance(stage["compile"], bool):
+        c.add(f"{name}.compile: expected true or false, got {stage['compile']!r}")
     betas = c.get(f"{name}.betas")
     if betas is not None and (len(betas) != 2 or not all(isinstance(b, (int, float)) and 0 <= b < 1 for b in betas)):
         c.add(f"{name}.betas: expected two numbers in [0, 1), got {list(betas)}")

@@ -39,6 +39,9 @@ pretrain:                     # paper: constant LR after warmup
   log_every: 10
   ckpt_every: 200
   keep_last: 2
+  precision: fp32             # fp32 | bf16 | auto (bf16 where native: ~1.3x on an AMX CPU, docs/performance.md)
+  adamw_impl: fused           # fused | foreach | for_loop (the last two: bitwise the loop of a8a419c)
+  compile: false              # torch.compile the DiT while training: faster steps after ~4 s (warm cache) to ~70 s of compiling
 
 finetune:                     # paper: cosine after warmup
   steps: 1600
@@ -56,6 +59,9 @@ finetune:                     # paper: cosine after warmup
   log_every: 10
   ckpt_every: 400
   keep_last: 2
+  precision: fp32             # fp32 | bf16 | auto (bf16 where native: ~1.3x on an AMX CPU, docs/performance.md)
+  adamw_impl: fused           # fused | foreach | for_loop (the last two: bitwise the loop of a8a419c)
+  compile: false              # torch.compile the DiT while training: faster steps after ~4 s (warm cache) to ~70 s of compiling
 
 eval:
   seeds: [100, 101]           # held out: MT1 layouts the demos never saw
