@@ -6,6 +6,7 @@ table says how many seeds each arm has, so a partial run reports what it has.
 
 from __future__ import annotations
 
+import functools
 import os
 import platform
 import socket
@@ -20,8 +21,10 @@ from recipes.ablate import utils
 from recipes.common.report import _subplots, write_json
 
 
+@functools.lru_cache(maxsize=1)
 def provenance() -> dict:
-    """Commit, machine and command, stored beside every result."""
+    """Commit, machine and command of this process, stored beside every result (read once, at the
+    first call: the checkout may move on while a long run goes)."""
     try:
         commit = subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True,
                                          stderr=subprocess.DEVNULL).strip()
