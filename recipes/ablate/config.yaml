@@ -25,6 +25,7 @@ arms:
   action_only: {variant: action_only, pretrained: false}
   joint_pretrained: {variant: joint, pretrained: true}
 select: []                   # run only these arms (empty: all), e.g. select=[joint,action_only]
+report_only: false            # true: rebuild table.md / metrics.json / benchmark.png from the files, run nothing
 reference_arm: joint          # the paired differences are reference_arm minus every other arm
 
 model:

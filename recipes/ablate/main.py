@@ -3,6 +3,7 @@
     python -m recipes.ablate.main                          # all arms, 3 training seeds (hours on 2 cores)
     python -m recipes.ablate.main seeds=[0] eval.episodes=10
     python -m recipes.ablate.main --smoke                  # the pipeline in about a minute
+    python -m recipes.ablate.main report_only=true         # the report of what is on disk, nothing run
 
 Each (arm, training seed) trains one task-conditioned model on the demonstrations of every task
 (``joint_pretrained`` first pretrains on the action-free videos) and plays the same
@@ -144,12 +145,13 @@ def run(cfg) -> dict:
     t0 = time.perf_counter()
     print(f"[ablate] {len(cfg.arms)} arms x {len(cfg.seeds)} training seeds on {len(utils.tasks(cfg))} tasks, "
           f"{cfg.eval.episodes} episodes per task; results under {run_dir}/", flush=True)
-    data = utils.make_data(cfg)
-    for seed in cfg.seeds:  # seed-major: a stopped run has complete seeds for every arm
-        for arm in cfg.arms:
-            run_job(cfg, data, arm, int(seed), run_dir)
-    if cfg.eval.get("baselines", True):
-        run_baselines(cfg, run_dir)
+    if not cfg.get("report_only", False):
+        data = utils.make_data(cfg)
+        for seed in cfg.seeds:  # seed-major: a stopped run has complete seeds for every arm
+            for arm in cfg.arms:
+                run_job(cfg, data, arm, int(seed), run_dir)
+        if cfg.eval.get("baselines", True):
+            run_baselines(cfg, run_dir)
     out = report.write_report(cfg, run_dir)
     out["wall_time_s"] = round(time.perf_counter() - t0, 1)
     print("\n" + out["text"])

@@ -88,6 +88,19 @@ def load_track_metrics(cfg, run_dir: Path, arm: str) -> dict | None:
     return m
 
 
+def episode_counts(cfg, run_dir: Path) -> dict:
+    """``{arm: {task: (successes, episodes)}}`` over every seed, finished or not (the run's progress)."""
+    out = {}
+    for arm in cfg.arms:
+        row = {}
+        for task in utils.tasks(cfg):
+            eps = [e for seed in cfg.seeds
+                   for e in utils.read_episodes(utils.job_dir(run_dir, arm, int(seed)) / "episodes" / f"{task}.json")]
+            row[task] = (sum(bool(e["success"]) for e in eps), len(eps))
+        out[arm] = row
+    return out
+
+
 def _pct(x: float) -> str:
     return f"{100 * x:.1f}"
 
@@ -132,7 +145,8 @@ def summarise(cfg, run_dir: Path) -> dict:
         m = load_track_metrics(cfg, run_dir, arm)
         if m is not None or not JOPATConfig.tiny(variant=spec.variant).has_track:
             tracks[arm] = m  # None: the variant predicts no tracks
-    return {"arms": arms, "differences": diffs, "reference": ref, "baselines": baselines, "tracks": tracks}
+    return {"arms": arms, "differences": diffs, "reference": ref, "baselines": baselines, "tracks": tracks,
+            "counts": episode_counts(cfg, run_dir)}
 
 
 def table_text(cfg, s: dict) -> str:
@@ -157,6 +171,13 @@ def table_text(cfg, s: dict) -> str:
         for arm, d in s["differences"].items():
             out.append(f"| {arm} | {100 * d['difference']:+.1f} | [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}] | "
                        f"{100 * d['detectable']:.1f} | {len(d['seeds'])} |")
+        out.append("")
+    counts = s.get("counts") or {}
+    if any(n for row in counts.values() for _, n in row.values()):
+        out += ["## Episodes played so far (successes / episodes, every training seed, finished or not)", "",
+                "| Task | " + " | ".join(counts) + " |", "|---|" + "---:|" * len(counts)]
+        for t in utils.tasks(cfg):
+            out.append(f"| {t} | " + " | ".join(f"{counts[a][t][0]}/{counts[a][t][1]}" for a in counts) + " |")
         out.append("")
     if s["tracks"]:
         from recipes.common.report import track_table
@@ -208,7 +229,7 @@ def write_report(cfg, run_dir: Path) -> dict:
     metrics = {
         "arms": {a: {k: v for k, v in r.items() if k != "success"} for a, r in s["arms"].items()},
         "differences": s["differences"], "reference_arm": s["reference"], "baselines": s["baselines"],
-        "track_metrics": s["tracks"],
+        "track_metrics": s["tracks"], "episodes_so_far": s["counts"],
         "budget": budget_text(cfg), "files": {"table": str(run_dir / "table.md"), "plot": str(png) if png else None},
         "config": OmegaConf.to_container(cfg, resolve=True), **provenance(),
     }
