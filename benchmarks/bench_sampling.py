@@ -46,6 +46,15 @@ from jopat_rl.modules.fast_sampling import FastSampler
 from jopat_rl.summary import denoise_flops, encoder_flops
 
 
+def emit(text: str, path: str | None) -> str:
+    """Print a benchmark's table and, with ``--out``, also write it to ``path``."""
+    print(text)
+    if path:
+        with open(path, "w") as f:
+            f.write(text)
+    return text
+
+
 def machine_info(device: str) -> str:
     cpu = "?"
     try:
@@ -209,11 +218,7 @@ def main(argv=None) -> str:
         for batch in args.batches:
             rows += run_config(preset, batch, args)
     out = "\n".join(header) + f"\nload average at end: {load_average()}\n\n" + table(rows, args.device) + "\n"
-    print(out)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(out)
-    return out
+    return emit(out, args.out)
 
 
 if __name__ == "__main__":

@@ -281,7 +281,7 @@ def main(argv=None) -> str:
         print(json.dumps(run_worker(json.loads(args.worker))))
         return ""
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    from bench_sampling import load_average, machine_info
+    from bench_sampling import emit, load_average, machine_info
 
     arms = args.arm or [parse_arm("old=/work/wt-a8a"), parse_arm(f"new={os.getcwd()}")]
     cmd = "python benchmarks/bench_train_speedup.py " + " ".join(sys.argv[1:] if argv is None else argv)
@@ -341,11 +341,7 @@ def main(argv=None) -> str:
             m = statistics.fmean(losses[-tail:])
             lines.append(f"| {n} | {m:.4f} | {(m - base) / base:+.2%} |")
     out = "\n".join(lines) + "\n"
-    print(out)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(out)
-    return out
+    return emit(out, args.out)
 
 
 if __name__ == "__main__":

@@ -43,7 +43,7 @@ from jopat_rl.summary import denoise_flops, encoder_flops
 from jopat_rl.training import TrainConfig
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from bench_sampling import load_average, machine_info, percentile  # noqa: E402
+from bench_sampling import emit, load_average, machine_info, percentile  # noqa: E402
 
 # bf16 dense tensor-core peak (TFLOP/s, no sparsity) by device-name substring, first match wins.
 BF16_PEAK_TFLOPS = (
@@ -218,11 +218,7 @@ def main(argv=None) -> str:
             f"{'model' if ratio > 1 else 'data'} |"
         )
     out = "\n".join(lines) + "\n"
-    print(out)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(out)
-    return out
+    return emit(out, args.out)
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
 
-__all__ = ["atomic_write", "atomic_write_text", "atomic_torch_save"]
+__all__ = ["atomic_write", "atomic_write_text", "atomic_torch_save", "pid_alive"]
 
 
 @contextlib.contextmanager
@@ -63,3 +63,15 @@ def atomic_torch_save(payload, path: str | os.PathLike) -> Path:
     with atomic_write(path, "wb") as f:
         torch.save(payload, f)
     return Path(path)
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists: lock files hold their owner's pid, and a lock whose owner is
+    gone (killed) may be taken over."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

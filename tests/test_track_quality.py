@@ -14,12 +14,7 @@ S = 64  # frame size: TAP-Vid's 1..16 px at 256x256 are 0.25..4 px here
 THR = [0.25, 0.5, 1.0, 2.0, 4.0]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _gt(B=2, H=4, N=3):

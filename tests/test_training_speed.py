@@ -20,13 +20,7 @@ from jopat_rl.validation import check_finite
 STEPS = 4
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread: two oversubscribe the shared 2-core CPU."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _cfg():

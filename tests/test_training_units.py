@@ -20,14 +20,7 @@ from jopat_rl.training import (
 from jopat_rl.training.trainer import train
 from recipes.common.builders import make_synthetic_sampler
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread: two oversubscribe the shared 2-core CPU (10-20x slower under load)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_ema_warmup_and_average():

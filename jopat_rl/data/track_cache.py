@@ -55,7 +55,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-from jopat_rl.atomic import atomic_write_text
+from jopat_rl.atomic import atomic_write_text, pid_alive
 from jopat_rl.config import JOPATConfig
 from jopat_rl.data.windows import ShortEpisodeError, WindowSpec, anchor_steps, compute_window_tracks
 from jopat_rl.tracks.grid import query_grid
@@ -79,16 +79,6 @@ def parse_shard(shard: str | tuple[int, int] | None) -> tuple[int, int]:
     if not 0 <= i < n:
         raise ValueError(f"shard: expected 0 <= i < n, got {i}/{n}")
     return i, n
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 class TrackCache:
@@ -128,7 +118,7 @@ class TrackCache:
                 pid = int(p.name.split("-")[2])
             except (IndexError, ValueError):
                 pid = -1
-            if pid != os.getpid() and (pid < 0 or not _pid_alive(pid)):
+            if pid != os.getpid() and (pid < 0 or not pid_alive(pid)):
                 shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
                 n += 1
         return n

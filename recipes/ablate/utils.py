@@ -18,7 +18,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from jopat_rl.atomic import atomic_write_text
+from jopat_rl.atomic import atomic_write_text, pid_alive
 from jopat_rl.config import VARIANTS
 from recipes.common import checks, stages
 from recipes.common.recipe_config import Checker
@@ -114,16 +114,6 @@ def episode_layouts(cfg) -> list[int]:
 
 
 # --- claiming work -------------------------------------------------------------------------------
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 @contextlib.contextmanager
 def claim(folder: Path):
     """Yield True if this process now owns ``folder`` (a lock file with its pid), False if a live
@@ -139,7 +129,7 @@ def claim(folder: Path):
                 pid = int(lock.read_text().strip() or 0)
             except (OSError, ValueError):
                 pid = 0
-            if pid and (pid == os.getpid() or _alive(pid)):
+            if pid and (pid == os.getpid() or pid_alive(pid)):
                 break
             lock.unlink(missing_ok=True)  # stale: its process was killed
             continue
