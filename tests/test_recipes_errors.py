@@ -70,6 +70,7 @@ CASES = [
     ("ablate", ["arms.joint.variant=bogus"], "arms.joint.variant: expected one of"),
     ("ablate", ["reference_arm=warm"], "reference_arm: 'warm' is not one of the arms"),
     ("ablate", ["eval.layout_seed=0"], "must be held out"),
+    ("ablate", ["select=[joint,warm]"], "select: ['warm'] are not arms"),
 ]
 
 

@@ -24,7 +24,7 @@ arms:
   no_visibility: {variant: no_visibility, pretrained: false}
   action_only: {variant: action_only, pretrained: false}
   joint_pretrained: {variant: joint, pretrained: true}
-select: []                   # run only these arms (empty: all), e.g. select=[joint,action_only]
+select: []                   # this process runs only these arms (empty: all); the report covers every arm
 report_only: false            # true: rebuild table.md / metrics.json / benchmark.png from the files, run nothing
 reference_arm: joint          # the paired differences are reference_arm minus every other arm
 

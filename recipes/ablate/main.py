@@ -148,7 +148,7 @@ def run(cfg) -> dict:
     if not cfg.get("report_only", False):
         data = utils.make_data(cfg)
         for seed in cfg.seeds:  # seed-major: a stopped run has complete seeds for every arm
-            for arm in cfg.arms:
+            for arm in utils.selected_arms(cfg):
                 run_job(cfg, data, arm, int(seed), run_dir)
         if cfg.eval.get("baselines", True):
             run_baselines(cfg, run_dir)

@@ -45,6 +45,9 @@ def validate(cfg) -> None:
         ref = c.get("reference_arm", None)
         if ref is not None and ref not in arms:
             c.add(f"reference_arm: {ref!r} is not one of the arms {list(arms)}")
+        unknown = [a for a in (c.get("select", None) or []) if a not in arms]
+        if unknown:
+            c.add(f"select: {unknown} are not arms; the arms are {list(arms)}")
     need_video = arms is not None and any(bool(s.get("pretrained", False)) for s in arms.values())
     checks.check_data(c, need_demos=True, need_video=need_video)
     checks.check_stage(c, "pretrain")
@@ -66,26 +69,21 @@ def tasks(cfg) -> list[str]:
 
 
 def prepare(cfg):
-    """The config with only the ``select``-ed arms (all when empty) and ``model.task_names`` filled in
-    (demo tasks, then video tasks) when empty."""
+    """The config with ``model.task_names`` filled in (demo tasks, then video tasks) when empty."""
     cfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
-    select = list(cfg.get("select") or [])
-    unknown = [a for a in select if a not in (cfg.get("arms") or {})]
-    if unknown:
-        from recipes.common.recipe_config import RecipeConfigError
-
-        raise RecipeConfigError(f"config error in recipes/ablate/config.yaml:\n  - select: {unknown} are not "
-                                f"arms; the arms are {list(cfg.get('arms') or {})}")
-    if select:
-        cfg.arms = {a: cfg.arms[a] for a in select}
     if cfg.model.get("task_conditioning", "none") != "none" and not cfg.model.get("task_names"):
         video = list(cfg.data.get("video_tasks") or [])
         cfg.model.task_names = tasks(cfg) + [t for t in video if t not in tasks(cfg)]
     return cfg
 
 
+def selected_arms(cfg) -> list[str]:
+    """The arms this process runs: ``select`` (all when empty). The report covers every arm on disk."""
+    return list(cfg.get("select") or []) or list(cfg.arms)
+
+
 def needs_video(cfg) -> bool:
-    return any(bool(spec.get("pretrained", False)) for spec in cfg.arms.values())
+    return any(bool(cfg.arms[a].get("pretrained", False)) for a in selected_arms(cfg))
 
 
 def make_data(cfg):
