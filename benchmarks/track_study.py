@@ -21,9 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -43,25 +40,6 @@ ARMS = {
     "v_disp": dict(prediction_type={"track": "v_prediction"}, track_coordinates="displacement", clip_track=8.0),
 }
 STEP_COUNTS = (10, 25, 100)
-
-
-def _commit() -> str:
-    try:
-        return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True).strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
-def _machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu}, {torch.get_num_threads()} thread(s), torch {torch.__version__}"
 
 
 def study_config(args, arm: str):
@@ -98,6 +76,7 @@ def _scores(m: dict) -> dict:
 def run_arm(args, arm: str, data) -> dict:
     from jopat_rl.atomic import atomic_write_text
     from jopat_rl.evaluation import sampled_track_metrics
+    from recipes.ablate.report import provenance
     from recipes.common import stages
 
     out = Path(args.out) / arm / "result.json"
@@ -120,7 +99,7 @@ def run_arm(args, arm: str, data) -> dict:
         "arm": arm, "overrides": ARMS[arm], "steps": args.steps, "tracks": tracks,
         "success": rep.as_dict(), "train_seconds": round(train_s, 1),
         "final_loss_track": ft.history[-1].get("loss_track") if ft.history else None,
-        "commit": _commit(), "machine": _machine(), "command": " ".join(sys.argv),
+        **provenance(),
         "wall_seconds": round(time.perf_counter() - t0, 1),
     }
     atomic_write_text(out, json.dumps(result, indent=1, default=float))
