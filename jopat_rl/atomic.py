@@ -6,6 +6,11 @@ target's own folder (so the rename stays on one filesystem), are flushed and fsy
 published with one ``os.replace``; the folder is fsynced so the rename itself is durable. On any
 error the temp file is removed and the target is left as it was.
 
+A folder that must appear whole (a ``save_pretrained`` model directory) goes through
+:func:`atomic_directory`: its files are written into a temp folder beside it, fsynced, and the
+folder is renamed into place, so a killed writer leaves at most a hidden ``.<name>.*.tmp`` folder,
+never a half directory under the real name.
+
 Example:
     >>> import json, tempfile, pathlib
     >>> p = pathlib.Path(tempfile.mkdtemp()) / "metrics.json"
@@ -23,7 +28,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
 
-__all__ = ["atomic_write", "atomic_write_text", "atomic_torch_save", "pid_alive"]
+__all__ = ["atomic_write", "atomic_write_text", "atomic_torch_save", "atomic_directory", "pid_alive"]
 
 
 @contextlib.contextmanager
@@ -63,6 +68,60 @@ def atomic_torch_save(payload, path: str | os.PathLike) -> Path:
     with atomic_write(path, "wb") as f:
         torch.save(payload, f)
     return Path(path)
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        dfd = os.open(path, os.O_RDONLY)
+        os.fsync(dfd)
+        os.close(dfd)
+    except OSError:
+        pass
+
+
+@contextlib.contextmanager
+def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield an empty temp folder beside ``path``; when the block ends without error, every file in it
+    is fsynced and the folder replaces ``path``.
+
+    An existing ``path`` is first renamed aside and removed after the new folder is in place (POSIX
+    renames a folder only over an empty one), so a reader sees the old folder, the new one, or, for
+    the instant between the two renames, none; never a partial one. On error the temp folder is
+    removed and ``path`` is left as it was.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> d = pathlib.Path(tempfile.mkdtemp()) / "model"
+        >>> with atomic_directory(d) as tmp:
+        ...     _ = (tmp / "config.json").write_text("{}")
+        >>> sorted(p.name for p in d.iterdir())
+        ['config.json']
+    """
+    import shutil
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise FileExistsError(f"{path} exists and is not a folder; not replaced")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
+    old = None
+    try:
+        yield tmp
+        for f in tmp.rglob("*"):
+            if f.is_file():
+                with open(f, "rb+") as fh:
+                    os.fsync(fh.fileno())
+        _fsync_dir(tmp)
+        if path.exists():
+            old = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.old.", suffix=".tmp"))
+            os.replace(path, old / path.name)
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
 
 
 def pid_alive(pid: int) -> bool:

@@ -152,7 +152,7 @@ def test_old_checkpoints_with_the_removed_fields_still_load(tmp_path):
     torch.manual_seed(0)
     model = JOPATWorldModel(JOPATConfig.tiny(depth=1))
     path = CheckpointManager(tmp_path / "ckpt").save(1, model)
-    payload = torch.load(path, weights_only=False)
+    payload = torch.load(path, weights_only=True)
     payload["config"].update(OLD_OPTIMISATION)  # as written before the fields moved to TrainConfig
     torch.save(payload, path)
     assert config_mismatch(payload["config"], model.cfg.to_dict()) == {}
@@ -164,7 +164,7 @@ def test_old_checkpoints_with_the_removed_fields_still_load(tmp_path):
         torch.testing.assert_close(a, b, msg=k)
     # the JOPATWorldModel.save format too
     model.save(tmp_path / "model.pt")
-    saved = torch.load(tmp_path / "model.pt", weights_only=False)
+    saved = torch.load(tmp_path / "model.pt", weights_only=True)
     saved["config"].update(OLD_OPTIMISATION)
     torch.save(saved, tmp_path / "model.pt")
     assert JOPATWorldModel.load(tmp_path / "model.pt").cfg == model.cfg

@@ -118,7 +118,8 @@ def test_pretrain_then_finetune_recipes(tmp_path):
 
     out = pt.run(_cfg("pretrain", [f"run_dir={tmp_path}/pre", f"work_dir={tmp_path}/cache"]))
     assert Path(out["model_ema"]).is_file()
+    assert sorted(p.name for p in Path(out["model_ema_dir"]).iterdir()) == ["config.json", "model.safetensors"]
     res = ft.run(_cfg("finetune", [f"run_dir={tmp_path}/ft", f"work_dir={tmp_path}/cache",
-                                   f"init_from={out['model_ema']}"]))
-    assert res["init_from"] == out["model_ema"] and "results" in res
+                                   f"init_from={out['model_ema_dir']}"]))  # the safetensors directory
+    assert res["init_from"] == out["model_ema_dir"] and "results" in res
     assert res["track_metrics"]["windows"] == 8 and "average_jaccard" in res["track_metrics"]["model"]

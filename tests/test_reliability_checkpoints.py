@@ -33,7 +33,7 @@ def test_shape_mismatch_is_checked_before_any_weight_is_copied(tmp_path):
     saved = JOPATWorldModel(JOPATConfig.tiny(track_grid=(5, 5)))
     path = tmp_path / "model.pt"
     saved.save(path)
-    payload = torch.load(path, weights_only=False)
+    payload = torch.load(path, weights_only=True)
     payload["config"] = JOPATConfig.tiny().to_dict()  # a lying config: the shapes must still be checked
     torch.save(payload, path)
     with pytest.raises(ValueError, match=r"weights do not match.*nothing was loaded"):

@@ -73,7 +73,7 @@ def test_checkpoint_atomic_rotation_and_contents(tmp_path):
         mgr.save(step, model, opt, sched, ema, recipe_config={"a": 1}, extra={"history": [step]})
     assert [p.name for p in mgr.checkpoints()] == ["ckpt_00000002.pt", "ckpt_00000003.pt"]
     assert not list(tmp_path.glob("*.tmp"))
-    payload = torch.load(mgr.latest(), weights_only=False)
+    payload = torch.load(mgr.latest(), weights_only=True)
     assert set(payload) >= {"model", "ema", "optimizer", "lr_schedule", "rng", "config", "step", "recipe_config"}
     assert set(payload["rng"]) >= {"python", "numpy", "torch"}
     assert payload["step"] == 3 and payload["extra"]["history"] == [3]

@@ -26,6 +26,8 @@ Examples:
 
 from __future__ import annotations
 
+import os
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -186,7 +188,7 @@ class RecedingHorizonWrapper(MultiStepActorWrapper):
 
 
 def make_jopat_policy(
-    world_model: JOPATWorldModel,
+    world_model: JOPATWorldModel | str | os.PathLike,
     *,
     replan_interval: int | None = None,
     return_predictions: bool = False,
@@ -197,7 +199,12 @@ def make_jopat_policy(
 
     ``replan_interval`` defaults to ``cfg.executed_prefix`` (8 in the paper). The env must
     carry an ``is_init`` entry (torchrl ``InitTracker``), see :func:`jopat_rl.transforms.make_policy_transforms`.
+
+    ``world_model`` may also be a path: a ``save_pretrained`` directory or a ``JOPATWorldModel.save`` file
+    (:meth:`JOPATWorldModel.load`, which refuses files that need pickle), loaded on the CPU in eval mode.
     """
+    if isinstance(world_model, (str, os.PathLike)):
+        world_model = JOPATWorldModel.load(world_model).eval()
     cfg = world_model.cfg
     actor = JOPATActor(world_model, return_predictions=return_predictions, **actor_kwargs)
     return RecedingHorizonWrapper(

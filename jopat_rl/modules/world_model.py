@@ -278,22 +278,52 @@ class JOPATWorldModel(nn.Module):
         return {k: v for k, v in self.state_dict().items() if not k.startswith(FROZEN_PREFIX)}
 
     def save(self, path: str | os.PathLike) -> None:
-        """Config, weights and normalisation statistics, written atomically (:mod:`jopat_rl.atomic`)."""
+        """Config, weights and normalisation statistics in one ``torch.save`` file, written atomically
+        (:mod:`jopat_rl.atomic`). It holds tensors and plain data only, so :meth:`load` reads it with
+        ``weights_only=True``; :meth:`save_pretrained` is the format to share (safetensors + JSON)."""
         from jopat_rl.atomic import atomic_torch_save
 
         atomic_torch_save({"config": self.cfg.to_dict(), "state_dict": self.trainable_state_dict()}, path)
 
     @classmethod
     def load(cls, path: str | os.PathLike, map_location="cpu", **config_overrides) -> JOPATWorldModel:
-        """Rebuild the model from its saved config; truncated or mismatched files are refused whole."""
+        """Rebuild the model from a :meth:`save` file (read with ``weights_only=True``: a file that needs
+        pickle is refused, :class:`~jopat_rl.checkpoint_io.UnsafeCheckpointError`) or a
+        :meth:`save_pretrained` directory; truncated or mismatched files are refused whole."""
         from jopat_rl.checkpoint_io import load_state_strictly, read_checkpoint
 
+        if os.path.isdir(path):
+            return cls.from_pretrained(path, map_location=map_location, **config_overrides)
         payload = read_checkpoint(path)
         if "config" not in payload or "state_dict" not in payload:
             raise ValueError(f"{path} is not a JOPATWorldModel.save file (keys {sorted(payload)[:6]})")
         cfg = JOPATConfig.from_dict({**payload["config"], **config_overrides}, legacy=True)
         model = cls(cfg)
         load_state_strictly(model, payload["state_dict"], f"checkpoint {path}", ignore_prefix=FROZEN_PREFIX)
+        return model.to(map_location) if map_location not in (None, "cpu") else model
+
+    def save_pretrained(self, directory: str | os.PathLike) -> None:
+        """Write ``directory`` with ``config.json`` (the full config, and the frozen encoders' identity and
+        checksum) and ``model.safetensors`` (trainable weights and normaliser statistics); nothing pickled,
+        the frozen target encoder not copied, the folder published atomically (:mod:`jopat_rl.pretrained`)."""
+        from jopat_rl.pretrained import write_pretrained
+
+        write_pretrained(self, directory, self.trainable_state_dict())
+
+    @classmethod
+    def from_pretrained(cls, directory: str | os.PathLike, map_location="cpu", **config_overrides) -> JOPATWorldModel:
+        """The model of a :meth:`save_pretrained` directory. ``config_overrides`` replace saved fields (e.g.
+        ``latent_encoder_path`` where the frozen encoder lives on this machine); a frozen encoder whose
+        checksum differs from the recorded one, a truncated or changed weights file, or weights that do not
+        match the config are refused before anything is loaded."""
+        from jopat_rl.checkpoint_io import load_state_strictly
+        from jopat_rl.pretrained import check_frozen, read_pretrained
+
+        saved = read_pretrained(directory)
+        cfg = JOPATConfig.from_dict({**saved["config"], **config_overrides}, legacy=True)
+        model = cls(cfg)
+        check_frozen(saved["frozen"], model, f"from_pretrained({str(directory)!r})")
+        load_state_strictly(model, saved["state_dict"], f"model directory {directory}", ignore_prefix=FROZEN_PREFIX)
         return model.to(map_location) if map_location not in (None, "cpu") else model
 
 __all__ = ["JOPATWorldModel", "FROZEN_PREFIX"]

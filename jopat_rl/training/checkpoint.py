@@ -10,6 +10,11 @@ A checkpoint ``ckpt_<step:08d>.pt`` in the run's ``checkpoints/`` folder holds:
 * ``config``    the :class:`~jopat_rl.JOPATConfig` as a dict, plus the recipe's config;
 * ``step``      optimizer steps taken, and ``extra`` (e.g. the loss history).
 
+Everything in it is tensors and plain data (dict, list, tuple, str, int, float, bool, None), checked
+before writing, so that it loads with ``torch.load(weights_only=True)``
+(:func:`~jopat_rl.checkpoint_io.read_checkpoint`): resuming from a checkpoint cannot run code, and a
+file that needs pickle is refused (:class:`~jopat_rl.checkpoint_io.UnsafeCheckpointError`).
+
 Writing is atomic: the payload goes to a temp file in the same folder, is flushed and
 fsynced, then published with ``os.replace``; a reader (or a resume after ``SIGKILL``) sees
 either the previous set of checkpoints or the new complete file, never a partial one. Leftover
@@ -39,13 +44,14 @@ import torch
 from torch import nn
 
 from jopat_rl.atomic import atomic_torch_save
-from jopat_rl.checkpoint_io import check_config, config_mismatch, load_state_strictly, read_checkpoint
+from jopat_rl.checkpoint_io import check_config, check_plain_data, config_mismatch, load_state_strictly, read_checkpoint
 from jopat_rl.config import JOPATConfig
 from jopat_rl.modules.world_model import FROZEN_PREFIX
 from jopat_rl.training.distributed import unwrap_model
 from jopat_rl.training.seeding import get_rng_state, set_rng_state
 
-__all__ = ["CheckpointManager", "load_world_model", "init_from_checkpoint", "InitReport", "REINIT_GROUPS"]
+__all__ = ["CheckpointManager", "load_world_model", "init_from_checkpoint", "read_init_source", "InitReport",
+           "REINIT_GROUPS"]
 
 _NAME = re.compile(r"^ckpt_(\d{8})\.pt$")
 
@@ -92,6 +98,7 @@ class CheckpointManager:
             "rng": get_rng_state(),
             "extra": extra or {},
         }
+        check_plain_data(payload, f"checkpoint of step {step}")  # what weights_only=True will read back
         path = atomic_torch_save(payload, self.directory / f"ckpt_{int(step):08d}.pt")
         self._rotate()
         return path
@@ -132,11 +139,13 @@ class CheckpointManager:
 
 
 def load_world_model(path: str | os.PathLike, use_ema: bool = True, **config_overrides):
-    """A :class:`~jopat_rl.modules.JOPATWorldModel` from a training checkpoint (EMA weights by default)
-    or from a ``JOPATWorldModel.save`` file."""
+    """A :class:`~jopat_rl.modules.JOPATWorldModel` from a training checkpoint (EMA weights by default),
+    a ``JOPATWorldModel.save`` file or a ``JOPATWorldModel.save_pretrained`` directory."""
     from jopat_rl.modules import JOPATWorldModel
 
     path = Path(path)
+    if path.is_dir():
+        return JOPATWorldModel.from_pretrained(path, **config_overrides).eval()
     payload = read_checkpoint(path)
     if "state_dict" in payload and "model" not in payload:  # JOPATWorldModel.save format
         return JOPATWorldModel.load(path, **config_overrides)
@@ -187,12 +196,24 @@ class InitReport:
         return out
 
 
+def read_init_source(path: str | os.PathLike) -> dict:
+    """The payload of a training checkpoint or ``save`` file, or ``{"config", "state_dict", "frozen"}`` of a
+    ``save_pretrained`` directory: what :func:`init_from_checkpoint` reads."""
+    if Path(path).is_dir():
+        from jopat_rl.pretrained import read_pretrained
+
+        return read_pretrained(path)
+    return read_checkpoint(path)
+
+
 def init_from_checkpoint(model: nn.Module, path: str | os.PathLike, *, reinit=(), use_ema: bool = True,
                          payload: dict | None = None) -> InitReport:
     """Initialise ``model`` (a fresh :class:`~jopat_rl.modules.JOPATWorldModel`) for finetuning from a checkpoint.
 
-    Everything loads strictly: a missing or unexpected key, a shape or an architectural config field
-    that differs is an error naming it, and then nothing is loaded. Two exceptions, both logged in the
+    ``path`` is a training checkpoint, a ``JOPATWorldModel.save`` file or a ``save_pretrained`` directory
+    (whose recorded frozen target encoder must match ``model``'s). Everything loads strictly: a missing or
+    unexpected key, a shape or an architectural config field that differs is an error naming it, and then
+    nothing is loaded. Two exceptions, both logged in the
     returned :class:`InitReport`:
 
     * ``reinit`` names groups of :data:`REINIT_GROUPS` that keep the model's fresh initialisation
@@ -223,7 +244,12 @@ def init_from_checkpoint(model: nn.Module, path: str | os.PathLike, *, reinit=()
         raise ValueError(f"init_from_reinit: unknown groups {unknown}; expected a subset of {sorted(REINIT_GROUPS)}")
     base = unwrap_model(model)
     where = f"init_from={path}"
-    payload = read_checkpoint(path) if payload is None else payload  # payload: ``path`` already read
+    if payload is None:  # payload: ``path`` already read
+        payload = read_init_source(path)
+    if payload.get("frozen"):  # a save_pretrained directory: its latents must be the model's
+        from jopat_rl.pretrained import check_frozen
+
+        check_frozen(payload["frozen"], base, where)
     if "state_dict" in payload and "model" not in payload:  # JOPATWorldModel.save format
         state = payload["state_dict"]
     else:

@@ -215,12 +215,12 @@ def make_model(model_cfg: JOPATConfig, init_from: str | os.PathLike | None = Non
     initialisation, and a checkpoint without task conditioning gets a fresh task embedding); what was
     re-initialised or added is printed."""
     from jopat_rl.modules import JOPATWorldModel
-    from jopat_rl.training.checkpoint import init_from_checkpoint, read_checkpoint
+    from jopat_rl.training.checkpoint import init_from_checkpoint, read_init_source
     from recipes.common.recipe_config import RecipeConfigError
 
     torch.manual_seed(seed)
     if init_from:
-        payload = read_checkpoint(init_from)
+        payload = read_init_source(init_from)
         saved = (payload.get("config") or {}).get("action_dim")
         if "action" not in init_from_reinit and saved is not None and saved != model_cfg.action_dim:
             raise RecipeConfigError(

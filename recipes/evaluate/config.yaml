@@ -6,7 +6,7 @@ device: auto                  # auto (CUDA when available, else CPU) | cpu | cud
 seed: 0
 logger: csv
 num_threads: 1
-checkpoint: ???               # model_ema.pt (JOPATWorldModel.save) or checkpoints/ckpt_*.pt
+checkpoint: ???               # model_ema/ (save_pretrained), model_ema.pt (JOPATWorldModel.save) or checkpoints/ckpt_*.pt
 use_ema: true
 model:
   action_dim: null            # optional: refuse a checkpoint with another action size (the env's is always checked)

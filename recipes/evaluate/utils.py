@@ -8,10 +8,19 @@ from recipes.common import checks
 from recipes.common.recipe_config import Checker
 
 
+def _file_or_dir(cfg, key: str) -> str:
+    """A save_pretrained directory is checked as a folder, anything else as a file."""
+    from omegaconf import OmegaConf
+
+    v = OmegaConf.select(cfg, key, default=None, throw_on_missing=False)
+    return "dir" if v and Path(str(v)).expanduser().is_dir() else "file"
+
+
 def validate(cfg) -> None:
     c = Checker(cfg, "recipes/evaluate/config.yaml")
     checks.check_common(c)
-    c.path("checkpoint", "file", " (model_ema.pt from a pretrain/finetune run, or checkpoints/ckpt_*.pt)")
+    c.path("checkpoint", _file_or_dir(cfg, "checkpoint"),
+           " (model_ema/ or model_ema.pt from a pretrain/finetune run, or checkpoints/ckpt_*.pt)")
     kind = c.choice("env.kind", ("metaworld", "libero", "so101"))
     if kind == "metaworld":
         c.metaworld_tasks("env.tasks", allow_empty=False)

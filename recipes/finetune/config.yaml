@@ -9,7 +9,7 @@ seed: 0
 logger: csv
 num_threads: 1
 progress: true
-init_from: null               # runs/pretrain/model_ema.pt or a checkpoints/ckpt_*.pt
+init_from: null               # runs/pretrain/model_ema (or model_ema.pt) or a checkpoints/ckpt_*.pt
 init_from_reinit: []          # [action]: re-initialise action_in/action_head/action_norm (another robot's actions,
                               # e.g. DROID -> LIBERO); everything else loads strictly. A checkpoint without task
                               # conditioning always gets a fresh task embedding (docs/recipes.md)

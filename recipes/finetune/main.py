@@ -1,6 +1,6 @@
 """Finetune JOPAT on demonstrations (all branches), from a pretrained checkpoint or from scratch.
 
-    python -m recipes.finetune.main init_from=runs/pretrain/model_ema.pt
+    python -m recipes.finetune.main init_from=runs/pretrain/model_ema.pt   # or init_from=runs/pretrain/model_ema
     python -m recipes.finetune.main --smoke
 """
 
@@ -22,7 +22,9 @@ def run(cfg) -> dict:
             return out
         model = res.sampling_model
         model.save(run_dir / "model_ema.pt")
+        model.save_pretrained(run_dir / "model_ema")  # the format to share: safetensors + JSON, nothing pickled
         out["model_ema"] = str(run_dir / "model_ema.pt")
+        out["model_ema_dir"] = str(run_dir / "model_ema")
         results = {}
         if cfg.eval.episodes and data.info.get("kind", "metaworld") == "metaworld":
             results["JOPAT (tiny, EMA)"] = stages.evaluate_model(cfg, model)

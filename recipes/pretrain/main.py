@@ -1,4 +1,5 @@
-"""Pretrain JOPAT on action-free video (action branch masked): ``run_dir/model_ema.pt`` + checkpoints.
+"""Pretrain JOPAT on action-free video (action branch masked): ``run_dir/model_ema/`` (safetensors + JSON,
+``save_pretrained``), ``run_dir/model_ema.pt`` (the same weights, ``save``) + checkpoints.
 
     python -m recipes.pretrain.main [key=value ...]
     python -m recipes.pretrain.main --smoke
@@ -23,7 +24,9 @@ def run(cfg) -> dict:
                "final_loss": res.history[-1]["loss"], "world_size": dist_info.world_size, "seconds": res.seconds}
         if dist_info.is_main:
             res.sampling_model.save(run_dir / "model_ema.pt")
+            res.sampling_model.save_pretrained(run_dir / "model_ema")  # the format to share: nothing pickled
             out["model_ema"] = str(run_dir / "model_ema.pt")
+            out["model_ema_dir"] = str(run_dir / "model_ema")
             from recipes.common.report import plot_loss_curves, write_json
 
             plot_loss_curves({"pretrain": res.history}, run_dir / "loss_curves.png", title="JOPAT video pretraining")
