@@ -54,6 +54,7 @@ def _evil_checkpoint(path: Path, marker: Path, raw: bool = False) -> Path:
     return path
 
 
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")  # torch's note on the raw pickle it refuses
 @pytest.mark.parametrize("raw", [False, True], ids=["torch.save", "raw-pickle"])
 def test_a_pickle_that_runs_code_is_refused_by_every_load_path(tmp_path, raw):
     from jopat_rl.training.trainer import TrainConfig, train
