@@ -89,6 +89,7 @@ class SimSO101Robot:
     """
 
     name = "sim_so101_follower"
+    robot_type = name  # lerobot's Robot sets robot_type = name; its record loop reads it
 
     def __init__(self, image_size: int | Sequence[int] = 224, control_dt: float = 0.1, camera: str = "front",
                  seed: int = 0, fast_render: bool = True):

@@ -1,0 +1,167 @@
+"""``JopatConfig``: LeRobot's ``--policy.type=jopat``, a thin shell over the project's :class:`~jopat_rl.JOPATConfig`.
+
+LeRobot's CLI (draccus) parses a ``PreTrainedConfig`` subclass; JOPAT's shapes and settings live in
+:class:`jopat_rl.JOPATConfig`. So that there is one source of truth, this config holds no copy of
+those fields: it names a ``JOPATConfig`` preset (``tiny``, ``paper``, ``paper_architecture``) and
+a mapping of field overrides, and :meth:`JopatConfig.jopat_config` builds the ``JOPATConfig`` from
+them, taking ``action_dim``, ``state_dim`` and ``num_views`` from the LeRobot features (the
+dataset's at training time, the saved ``config.json``'s afterwards). Bad overrides fail here, with
+``JOPATConfig``'s own messages. What is LeRobot's alone lives here: the feature mapping, the camera
+order, the optimiser preset (``TrainConfig.paper_finetune``'s AdamW values) and ``use_state``.
+
+Windows come from ``delta_timestamps``: :attr:`observation_delta_indices` fetches the frames
+``t-1 .. t + max(H + 1, H_p)`` of every camera (history, track clip and future frames) and
+:attr:`action_delta_indices` the chunk ``a_{t:t+K-1}``; LeRobot's ``*_is_pad`` flags become
+JOPAT's masks (:mod:`jopat_rl.lerobot.modeling_jopat`).
+
+Example (``-m`` flags as on the command line, here through draccus directly)::
+
+    >>> import draccus
+    >>> from jopat_rl.lerobot.configuration_jopat import JopatConfig
+    >>> cfg = draccus.parse(JopatConfig, args=["--preset=tiny", '--overrides={"depth": 1}', "--device=cpu"])
+    >>> jc = cfg.jopat_config(action_dim=4)
+    >>> jc.depth, jc.image_size, jc.action_horizon
+    (1, 64, 19)
+    >>> cfg.observation_delta_indices[:3], len(cfg.observation_delta_indices), cfg.action_delta_indices[-1]
+    ([-1, 0, 1], 21, 18)
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import NormalizationMode
+from lerobot.optim.optimizers import AdamWConfig
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+from jopat_rl.config import JOPATConfig
+
+PRESETS = ("tiny", "paper", "paper_architecture")
+# Set from the LeRobot features, never by hand: a mismatch would only show as a shape error in the model.
+FROM_FEATURES = ("action_dim", "state_dim", "num_views")
+
+__all__ = ["JopatConfig", "PRESETS"]
+
+
+@PreTrainedConfig.register_subclass("jopat")
+@dataclass
+class JopatConfig(PreTrainedConfig):
+    """LeRobot policy config of JOPAT.
+
+    Args:
+        preset: the :class:`~jopat_rl.JOPATConfig` classmethod to start from.
+        overrides: ``JOPATConfig`` fields to change (JSON on the command line, e.g.
+            ``--policy.overrides='{"depth": 1, "executed_prefix": 4}'``); ``action_dim``,
+            ``state_dim`` and ``num_views`` come from the features and may not be set here.
+        camera_keys: the cameras fed to the model, first = the tracked camera whose frames give the
+            future latents and tracks; ``None``: every visual input feature, in their order.
+        use_state: feed ``observation.state`` to the model (``state_dim`` = its width); the paper
+            uses none, which also lets one policy serve a sim env and a real arm whose state differ.
+        optimizer_*: AdamW settings of LeRobot's training preset (``TrainConfig.paper_finetune``'s).
+    """
+
+    preset: str = "tiny"
+    overrides: dict[str, Any] = field(default_factory=dict)
+    camera_keys: list[str] | None = None
+    use_state: bool = False
+
+    # JOPAT normalises actions (and the state) itself, with min/max statistics stored in the world
+    # model's buffers (set from the dataset stats at construction); frames go in as uint8. So the
+    # LeRobot processors pass every feature through unchanged: normalising twice would be wrong.
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.IDENTITY,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
+
+    optimizer_lr: float = 1e-4
+    optimizer_betas: tuple[float, float] = (0.9, 0.999)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 1e-6
+    optimizer_grad_clip_norm: float = 1.0
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.preset not in PRESETS:
+            raise ValueError(f"policy.preset={self.preset!r} is not one of {PRESETS}")
+        if isinstance(self.overrides, str):  # a JSON string from a config file written by hand
+            self.overrides = json.loads(self.overrides)
+        if not isinstance(self.overrides, dict):
+            raise ValueError(f"policy.overrides: expected a mapping of JOPATConfig fields, got {self.overrides!r}")
+        names = {f.name for f in dataclasses.fields(JOPATConfig)}
+        unknown = sorted(set(self.overrides) - names)
+        if unknown:
+            raise ValueError(f"policy.overrides: {unknown} are not JOPATConfig fields; its fields are {sorted(names)}")
+        derived = sorted(set(self.overrides) & set(FROM_FEATURES))
+        if derived:
+            raise ValueError(f"policy.overrides: {derived} come from the dataset / env features "
+                             f"(action, observation.state, the cameras); do not set them")
+        self.jopat_config()  # every JOPATConfig problem now, not at the first batch
+
+    # --- the project's config -----------------------------------------------------------------
+    def jopat_config(self, action_dim: int | None = None, state_dim: int | None = None,
+                     num_views: int | None = None) -> JOPATConfig:
+        """The :class:`~jopat_rl.JOPATConfig` this policy is: ``preset`` + ``overrides`` + the feature
+        dims (given, or read from ``input_features`` / ``output_features``)."""
+        derived = {"action_dim": action_dim, "state_dim": state_dim, "num_views": num_views}
+        if action_dim is None and self.action_feature is not None:
+            derived["action_dim"] = int(self.action_feature.shape[0])
+        if state_dim is None:
+            state = self.robot_state_feature
+            derived["state_dim"] = int(state.shape[0]) if self.use_state and state is not None else 0
+        if num_views is None and self.input_features:
+            derived["num_views"] = max(1, len(self.cameras))
+        derived = {k: v for k, v in derived.items() if v is not None}
+        return getattr(JOPATConfig, self.preset)(**{**self.overrides, **derived})
+
+    @property
+    def cameras(self) -> list[str]:
+        """The camera feature keys fed to the model, the tracked one first."""
+        return list(self.camera_keys) if self.camera_keys else list(self.image_features)
+
+    # --- LeRobot's interface --------------------------------------------------------------------
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        c = self.jopat_config()
+        last = max(c.future_offset + c.latent_frames - 1, c.track_horizon)
+        return list(range(1 - c.obs_history, last + 1))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.jopat_config().action_horizon))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(lr=self.optimizer_lr, betas=tuple(self.optimizer_betas), eps=self.optimizer_eps,
+                           weight_decay=self.optimizer_weight_decay, grad_clip_norm=self.optimizer_grad_clip_norm)
+
+    def get_scheduler_preset(self) -> None:
+        return None
+
+    def validate_features(self) -> None:
+        cams = self.cameras
+        if not cams:
+            raise ValueError(f"policy jopat needs at least one camera (a VISUAL feature such as "
+                             f"observation.images.front); the input features are {list(self.input_features or {})}")
+        missing = [k for k in cams if k not in self.image_features]
+        if missing:
+            raise ValueError(f"policy.camera_keys {missing} are not visual input features; "
+                             f"those are {list(self.image_features)}")
+        if self.action_feature is None or len(self.action_feature.shape) != 1:
+            raise ValueError(f"policy jopat needs a vector feature {ACTION!r} (FeatureType.ACTION); "
+                             f"the output features are {self.output_features}")
+        if self.use_state and self.robot_state_feature is None:
+            raise ValueError(f"policy.use_state=true needs the input feature {OBS_STATE!r} (FeatureType.STATE)")
+        shapes = {k: tuple(self.image_features[k].shape) for k in cams}
+        for k, s in shapes.items():
+            if len(s) != 3 or s[0] != 3:
+                raise ValueError(f"camera {k!r}: expected shape (3, H, W), found {s}")
+        self.jopat_config()  # the feature dims against the preset and overrides

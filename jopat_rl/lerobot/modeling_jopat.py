@@ -1,0 +1,284 @@
+"""``JopatPolicy``: JOPAT as a LeRobot ``PreTrainedPolicy``, over the same modules as the TorchRL front door.
+
+The policy holds one :class:`~jopat_rl.modules.JOPATWorldModel` (``self.model``) built from
+:meth:`JopatConfig.jopat_config`; training runs the project's :class:`~jopat_rl.objectives.JOPATLoss`
+and acting runs ``JOPATWorldModel.predict``, so a LeRobot-trained policy and a TorchRL-trained one
+are the same network with the same state dict (under the ``model.`` prefix here).
+
+**From a LeRobot batch to a JOPAT batch** (``forward``). With the config's ``delta_timestamps``
+LeRobot hands every camera as a clip ``[B, n, 3, h, w]`` of the frames ``t-1 .. t + max(H + 1, H_p)``
+(float in ``[0, 1]``; padded past either episode end by repeating the edge frame, flagged by
+``<camera>_is_pad``) and the actions ``a_{t:t+K-1}`` with ``action_is_pad``. From those:
+
+* ``pixels_history`` = the frames ``t-1, t`` (all cameras), ``future_pixels`` = ``t+H, t+H+1`` of
+  the tracked (first) camera, ``future_mask`` = neither is padding;
+* ``tracks`` / ``visibility``: the project's :class:`~jopat_rl.tracks.lucas_kanade.LucasKanadeTracker`
+  runs on the tracked camera's frames ``t .. t+H_p`` (the unpadded ones) from the
+  :func:`~jopat_rl.tracks.grid.query_grid` on ``o_t``, through
+  :func:`~jopat_rl.data.windows.compute_window_tracks`, the same code and padding rule as the
+  project's own windows; ``track_mask`` = not padding. This is the real track target, computed in
+  LeRobot's loop (on the CPU, ~ms per sample at 64x64), not a masked-out branch: LeRobot's dataset
+  has no track column, and caching tracks per (episode, anchor) would need a side file that
+  ``lerobot-train`` knows nothing of;
+* ``action_chunk`` = ``action``, ``action_mask`` = ``~action_is_pad``; ``state`` (``use_state``) =
+  ``observation.state`` at ``t``; ``task_index`` from the batch's ``task`` strings when the config
+  conditions on tasks.
+
+Frames are resized to ``image_size`` (antialiased bilinear) and turned back into uint8, the
+encoders' input.
+
+**Acting** (``select_action``): each call pushes the current frames into a two-frame history per
+camera (the first call repeats the frame, as ``CatFrames(padding="same")`` does for the TorchRL
+policy); when the action queue is empty the model samples a ``K``-action chunk and the first
+``executed_prefix`` of it are queued: receding-horizon replanning every ``executed_prefix`` steps,
+as :func:`~jopat_rl.modules.make_jopat_policy` does.
+
+**Files**: ``save_pretrained`` is LeRobot's (``config.json`` + ``model.safetensors``, no pickle); the
+frozen target encoder, whose weights live in their own folder, is left out, written atomically, and
+``from_pretrained`` refuses weights whose keys or shapes disagree with the config instead of
+LeRobot's default of loading what matches and logging the rest.
+"""
+from __future__ import annotations
+
+import os
+from collections import deque
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_STATE
+from tensordict import TensorDict
+from torch import Tensor
+
+from jopat_rl import keys as K
+from jopat_rl.lerobot.configuration_jopat import JopatConfig
+from jopat_rl.modules.world_model import FROZEN_PREFIX, JOPATWorldModel
+
+__all__ = ["JopatPolicy", "lerobot_batch_to_jopat"]
+
+_PREFIX = "model."  # the world model's attribute name: its state-dict keys start with it
+
+
+def _to_uint8(frames: Tensor, size: int, key: str) -> Tensor:
+    """LeRobot frames (float ``[0, 1]`` or uint8, ``[..., 3, h, w]``) -> uint8 ``[..., 3, size, size]``."""
+    if frames.ndim < 4 or frames.shape[-3] != 3:
+        raise ValueError(f"key {key!r}: expected frames [B, (T,) 3, H, W], got {list(frames.shape)}")
+    lead = frames.shape[:-3]
+    x = frames.reshape(-1, *frames.shape[-3:])
+    if x.dtype != torch.uint8:
+        x = x.float() * 255.0
+    elif tuple(x.shape[-2:]) == (size, size):
+        return frames
+    if tuple(x.shape[-2:]) != (size, size):
+        x = F.interpolate(x.float(), size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+    x = x.round().clamp(0, 255).to(torch.uint8)
+    return x.reshape(*lead, 3, size, size)
+
+
+def _task_index(batch: dict, task_names, n: int, device) -> Tensor:
+    tasks = batch.get("task")
+    if tasks is None:
+        raise KeyError(f"key 'task' is missing: this policy conditions on tasks {list(task_names)}")
+    tasks = [tasks] * n if isinstance(tasks, str) else list(tasks)
+    unknown = sorted({t for t in tasks if t not in task_names})
+    if unknown:
+        raise ValueError(f"key 'task': {unknown} are not among the policy's task_names {list(task_names)}")
+    return torch.tensor([list(task_names).index(t) for t in tasks], device=device)
+
+
+def lerobot_batch_to_jopat(batch: dict, config: JopatConfig, tracker, queries: Tensor) -> TensorDict:
+    """A LeRobot training batch (``delta_timestamps`` of ``config``) -> the JOPAT batch that
+    :class:`~jopat_rl.objectives.JOPATLoss` reads (see the module docstring)."""
+    from jopat_rl.data.windows import WindowSpec, compute_window_tracks
+
+    cfg = config.jopat_config()
+    cams = config.cameras
+    n = len(config.observation_delta_indices)
+    t0 = cfg.obs_history - 1  # the clip index of o_t
+    clips = []
+    for k in cams:
+        if k not in batch:
+            raise KeyError(f"key {k!r} is missing from the batch; it has {sorted(batch)}")
+        clip = _to_uint8(batch[k], cfg.image_size, k)
+        if clip.ndim != 5 or clip.shape[1] != n:
+            raise ValueError(f"key {k!r}: expected a clip [B, {n}, 3, H, W] (delta_timestamps of "
+                             f"observation_delta_indices), got {list(batch[k].shape)}; train through "
+                             f"lerobot-train or build the dataset with resolve_delta_timestamps(config, meta)")
+        clips.append(clip)
+    main = clips[0]
+    b = main.shape[0]
+    pad = batch.get(f"{cams[0]}_is_pad")
+    pad = torch.zeros(b, n, dtype=torch.bool) if pad is None else pad.bool().cpu()
+    hist = slice(t0 + 1 - cfg.obs_history, t0 + 1)
+    history = torch.stack([c[:, hist] for c in clips], 2) if cfg.num_views > 1 else main[:, hist]
+    H, Fl, Hp = cfg.future_offset, cfg.latent_frames, cfg.track_horizon
+    td = {
+        K.PIXELS_HISTORY: history,
+        K.FUTURE_PIXELS: main[:, t0 + H:t0 + H + Fl],
+        K.FUTURE_MASK: ~pad[:, t0 + H:t0 + H + Fl].any(-1),
+    }
+    action = batch[ACTION]
+    if action.ndim != 3 or action.shape[1] != cfg.action_horizon:
+        raise ValueError(f"key {ACTION!r}: expected an action chunk [B, {cfg.action_horizon}, "
+                         f"{cfg.action_dim}], got {list(action.shape)}")
+    td[K.ACTION_CHUNK] = action.float()
+    apad = batch.get(f"{ACTION}_is_pad")
+    td[K.ACTION_MASK] = torch.ones(action.shape[:2], dtype=torch.bool) if apad is None else ~apad.bool()
+    if cfg.has_track:
+        spec = WindowSpec.from_config(cfg)
+        frames = main.cpu()
+        tracks = queries.expand(b, Hp, *queries.shape).clone()
+        vis = torch.ones(b, Hp, queries.shape[0], dtype=torch.bool)
+        tmask = torch.zeros(b, Hp, dtype=torch.bool)
+        valid = (~pad[:, t0 + 1:t0 + 1 + Hp]).sum(-1)  # padding only ever follows the episode's last frame
+        for i in range(b):
+            if valid[i] == 0:  # o_t is the episode's last frame: no track target (masked)
+                continue
+            w = compute_window_tracks(frames[i, t0:t0 + 1 + int(valid[i])], tracker, queries, spec,
+                                      anchors=torch.tensor([0]), episode=f"batch row {i}")
+            tracks[i], vis[i], tmask[i] = w[K.TRACKS][0], w[K.VISIBILITY][0], w[K.TRACK_MASK][0]
+        td.update({K.TRACKS: tracks, K.VISIBILITY: vis, K.TRACK_MASK: tmask})
+    if cfg.state_dim > 0:
+        td[K.STATE] = batch[OBS_STATE][:, t0].float()
+    if cfg.task_conditioning != "none":
+        td[K.TASK_INDEX] = _task_index(batch, cfg.task_names, b, main.device)
+    device = action.device
+    return TensorDict({k: v.to(device) for k, v in td.items()}, batch_size=[b])
+
+
+class JopatPolicy(PreTrainedPolicy):
+    """JOPAT world-action model behind LeRobot's policy interface (see the module docstring).
+
+    Args:
+        config: the :class:`JopatConfig` (its ``input_features`` / ``output_features`` set, as
+            ``lerobot.policies.factory.make_policy`` does).
+        dataset_stats: LeRobot dataset statistics; ``action`` (and, with ``use_state``,
+            ``observation.state``) ``min`` / ``max`` set the world model's normalisers. ``None`` when
+            the weights (which hold them) are loaded afterwards.
+    """
+
+    config_class = JopatConfig
+    name = "jopat"
+
+    def __init__(self, config: JopatConfig, dataset_stats: dict | None = None, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        self.jopat_cfg = config.jopat_config()
+        self.model = JOPATWorldModel(self.jopat_cfg)
+        if dataset_stats is not None:
+            self._set_stats(dataset_stats)
+        self._tracker = None
+        self.reset()
+
+    def _set_stats(self, stats: dict) -> None:
+        pairs = [(ACTION, self.model.action_norm)]
+        if self.jopat_cfg.state_dim > 0:
+            pairs.append((OBS_STATE, self.model.state_norm))
+        for key, norm in pairs:
+            s = stats.get(key) or {}
+            if "min" not in s or "max" not in s:
+                raise KeyError(f"dataset_stats[{key!r}] needs 'min' and 'max' (JOPAT's min/max normaliser); "
+                               f"found {sorted(s)}")
+            norm.set_stats(torch.as_tensor(s["min"]), torch.as_tensor(s["max"]))
+
+    @property
+    def tracker(self):
+        """The point tracker of the training targets: the project's Lucas-Kanade tracker."""
+        if self._tracker is None:
+            from jopat_rl.tracks.lucas_kanade import LucasKanadeTracker
+
+            self._tracker = LucasKanadeTracker()
+        return self._tracker
+
+    # --- training --------------------------------------------------------------------------------
+    def get_optim_params(self) -> list:
+        return [p for p in self.parameters() if p.requires_grad]  # the frozen target encoder excluded
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        """The JOPAT loss (sum of the weighted ``loss_*`` terms) of a LeRobot batch, and its terms."""
+        from jopat_rl.objectives.jopat_loss import JOPATLoss
+        from jopat_rl.tracks.grid import query_grid
+
+        s, g = self.jopat_cfg.image_size, self.jopat_cfg.track_grid[0]
+        td = lerobot_batch_to_jopat(batch, self.config, self.tracker, query_grid(s, s, g))
+        terms = JOPATLoss(self.model)(td)  # a light shell over self.model: not a registered submodule
+        loss = sum(v for k, v in terms.items() if k.startswith("loss_"))
+        return loss, {k: float(v.detach()) for k, v in terms.items()}
+
+    # --- acting ----------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Clear the frame history and the queued actions (LeRobot calls this at every episode start)."""
+        self._frames = {k: deque(maxlen=self.jopat_cfg.obs_history) for k in self.config.cameras}
+        self._actions: deque[Tensor] = deque()
+        self.replans = 0  # how many chunks were sampled since the last reset
+
+    def _history(self, batch: dict, push: bool) -> Tensor:
+        """``pixels_history`` uint8 ``[B, T, (V,) 3, S, S]`` from the current frames and the kept ones."""
+        cfg = self.jopat_cfg
+        views = []
+        for k in self.config.cameras:
+            if k not in batch:
+                raise KeyError(f"key {k!r} is missing from the observation; it has {sorted(batch)}")
+            frame = _to_uint8(batch[k], cfg.image_size, k)
+            if frame.ndim == 5:  # a clip given whole: its last obs_history frames
+                views.append(frame[:, -cfg.obs_history:])
+                continue
+            kept = list(self._frames[k]) if push else list(self._frames[k])[1:]
+            kept.append(frame)
+            if push:
+                self._frames[k].append(frame)
+            kept = [kept[0]] * (cfg.obs_history - len(kept)) + kept  # padding="same" at the episode start
+            views.append(torch.stack(kept[-cfg.obs_history:], 1))
+        return torch.stack(views, 2) if cfg.num_views > 1 else views[0]
+
+    @torch.no_grad()
+    def _chunk(self, batch: dict, history: Tensor) -> Tensor:
+        cfg = self.jopat_cfg
+        state = batch[OBS_STATE].float() if cfg.state_dim > 0 else None
+        if state is not None and state.ndim == 3:
+            state = state[:, -1]
+        task = _task_index(batch, cfg.task_names, history.shape[0], history.device) \
+            if cfg.task_conditioning != "none" else None
+        self.replans += 1
+        return self.model.predict(history, state, task)["action"]
+
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """The sampled chunk ``[B, K, A]`` (raw action units) for the current observation; the
+        frame history is read, not advanced."""
+        return self._chunk(batch, self._history(batch, push=False))
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """The next action ``[B, A]``: from the queue, or from a new chunk every ``executed_prefix`` steps."""
+        history = self._history(batch, push=True)
+        if not self._actions:
+            chunk = self._chunk(batch, history)
+            self._actions.extend(chunk[:, : self.jopat_cfg.executed_prefix].transpose(0, 1))
+        return self._actions.popleft()
+
+    # --- files -----------------------------------------------------------------------------------
+    def _save_pretrained(self, save_directory: Path) -> None:
+        from safetensors.torch import save
+
+        from jopat_rl.atomic import atomic_write
+
+        self.config._save_pretrained(save_directory)
+        state = {_PREFIX + k: v.detach().contiguous().cpu() for k, v in self.model.trainable_state_dict().items()}
+        with atomic_write(Path(save_directory) / "model.safetensors") as f:
+            f.write(save(state, metadata={"format": "pt"}))
+
+    @classmethod
+    def _load_as_safetensor(cls, model: JopatPolicy, model_file: str, map_location: str, strict: bool) -> JopatPolicy:
+        from safetensors.torch import load_file
+
+        from jopat_rl.checkpoint_io import load_state_strictly
+
+        state = load_file(model_file, device="cpu")
+        foreign = sorted(k for k in state if not k.startswith(_PREFIX))
+        if foreign:
+            raise ValueError(f"{model_file}: keys {foreign[:5]} are not JOPAT world-model weights "
+                             f"(expected keys starting with {_PREFIX!r}); nothing was loaded")
+        inner = {k[len(_PREFIX):]: v for k, v in state.items()}
+        load_state_strictly(model.model, inner, os.fspath(model_file), ignore_prefix=FROZEN_PREFIX)
+        return model.to(map_location)
