@@ -215,6 +215,23 @@ def test_save_pretrained_round_trip(dataset, tmp_path):
         JopatPolicy.from_pretrained(tmp_path / "p")
 
 
+# lerobot-eval stops at the first episode end: the SO-101 sim reports info["succeed"], LeRobot reads "is_success"
+EVAL_CLI_FAILURE = "KeyError: 'is_success'"
+
+
+TRAIN_FLAGS = ["--policy.type=jopat", "--policy.discover_packages_path=jopat_rl.lerobot", "--policy.push_to_hub=false",
+               "--steps=2", "--wandb.enable=false", "--eval_freq=0"]
+EVAL_FLAGS = ["--env.discover_packages_path=jopat_rl.lerobot", "--env.type=so101", "--env.image_obs=true",
+              "--eval.n_episodes=2"]
+
+
+def test_docs_show_the_commands_the_slow_tests_run():
+    doc = (ROOT / "docs" / "lerobot.md").read_text()
+    for flag in [*TRAIN_FLAGS, *EVAL_FLAGS, "python -m lerobot.scripts.lerobot_train", "lerobot_eval",
+                 EVAL_CLI_FAILURE, "make_so101_eval_env", "EEDeltaToJoints", "record_loop"]:
+        assert flag in doc, f"docs/lerobot.md lacks {flag!r}"
+
+
 def test_docstring_examples():
     import doctest
 
@@ -241,11 +258,9 @@ def trained(dataset, tmp_path_factory):
     """``lerobot-train`` with the plugin: 2 steps, offline, no hub, no wandb."""
     root, _ = dataset
     out = tmp_path_factory.mktemp("lerobot_train") / "run"
-    log = _run(["lerobot.scripts.lerobot_train", "--policy.type=jopat",
-                "--policy.discover_packages_path=jopat_rl.lerobot", f"--policy.overrides={json.dumps(OVERRIDES)}",
-                "--policy.device=cpu", "--policy.push_to_hub=false", "--dataset.repo_id=local/jopat_so101",
-                f"--dataset.root={root}", "--steps=2", "--batch_size=2", "--num_workers=0", "--log_freq=1",
-                "--save_freq=2", "--eval_freq=0", "--wandb.enable=false", f"--output_dir={out}"], cwd=ROOT)
+    log = _run(["lerobot.scripts.lerobot_train", *TRAIN_FLAGS, f"--policy.overrides={json.dumps(OVERRIDES)}",
+                "--policy.device=cpu", "--dataset.repo_id=local/jopat_so101", f"--dataset.root={root}",
+                "--batch_size=2", "--num_workers=0", "--log_freq=1", "--save_freq=2", f"--output_dir={out}"], cwd=ROOT)
     return out / "checkpoints" / "last" / "pretrained_model", log
 
 
@@ -257,18 +272,13 @@ def test_lerobot_train_two_steps(trained):
     assert (ckpt / "policy_preprocessor.json").is_file()
 
 
-# lerobot-eval stops at the first episode end: the SO-101 sim reports info["succeed"], LeRobot reads "is_success"
-EVAL_CLI_FAILURE = "KeyError: 'is_success'"
-
-
 @pytest.mark.slow
 def test_lerobot_eval_on_the_so101_sim(trained, tmp_path):
     """The CLI parses (--env.type=so101 through the plugin) and runs until the env's info breaks it; LeRobot's
     ``eval_policy`` then runs 2 episodes on the same env with ``is_success`` supplied (docs/lerobot.md)."""
     ckpt, _ = trained
     args = [sys.executable, "-m", "lerobot.scripts.lerobot_eval", f"--policy.path={ckpt}", "--policy.device=cpu",
-            "--env.discover_packages_path=jopat_rl.lerobot", "--env.type=so101", "--env.image_obs=true",
-            "--env.episode_length=8", "--eval.n_episodes=2", "--eval.batch_size=1", f"--output_dir={tmp_path / 'cli'}"]
+            *EVAL_FLAGS, "--env.episode_length=8", "--eval.batch_size=1", f"--output_dir={tmp_path / 'cli'}"]
     res = subprocess.run(args, cwd=ROOT, env=_offline_env(), capture_output=True, text=True, timeout=900)
     if res.returncode != 0:  # the known failure, and nothing else (if it starts passing, the docs need updating)
         assert EVAL_CLI_FAILURE in res.stderr and "lerobot_eval.py" in res.stderr, res.stderr[-4000:]
