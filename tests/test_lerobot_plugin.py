@@ -156,6 +156,48 @@ def test_forward_on_a_real_lerobot_batch(dataset):
     assert policy.model.action_head.weight.grad is not None
 
 
+def test_two_cameras_state_and_the_episode_end():
+    """A hand-built batch in LeRobot's layout (two cameras, state, the last frame of an episode as anchor)."""
+    _plugin()
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from jopat_rl import keys as K
+    from jopat_rl.lerobot.configuration_jopat import JopatConfig
+    from jopat_rl.lerobot.modeling_jopat import lerobot_batch_to_jopat
+    from jopat_rl.tracks.grid import query_grid
+    from jopat_rl.tracks.lucas_kanade import LucasKanadeTracker
+
+    wrist = "observation.images.wrist"
+    cfg = JopatConfig(device="cpu", overrides=dict(OVERRIDES), use_state=True, camera_keys=[wrist, CAM],
+                      input_features={CAM: PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
+                                      wrist: PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
+                                      "observation.state": PolicyFeature(FeatureType.STATE, (6,))},
+                      output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))})
+    cfg.validate_features()
+    jc = cfg.jopat_config()
+    assert (jc.num_views, jc.state_dim, jc.action_dim) == (2, 6, 4)
+    n, b = len(cfg.observation_delta_indices), 2
+    frames = {k: torch.rand(b, n, 3, 32, 32) for k in (CAM, wrist)}
+    pad = torch.zeros(b, n, dtype=torch.bool)
+    pad[1, 2:] = True  # row 1: o_t is its episode's last frame (clip index 1), everything after is padding
+    batch = {**frames, f"{wrist}_is_pad": pad, f"{CAM}_is_pad": torch.zeros(b, n, dtype=torch.bool),
+             "observation.state": torch.arange(b * n * 6, dtype=torch.float32).reshape(b, n, 6),
+             "action": torch.rand(b, 19, 4), "action_is_pad": pad[:, 1:20]}
+    td = lerobot_batch_to_jopat(batch, cfg, LucasKanadeTracker(), query_grid(64, 64, 10))
+    hist = td[K.PIXELS_HISTORY]
+    assert hist.shape == (b, 2, 2, 3, 64, 64) and hist.dtype == torch.uint8
+    up = torch.nn.functional.interpolate(frames[wrist][:, 1], size=(64, 64), mode="bilinear", antialias=True)
+    assert torch.equal(hist[:, 1, 0], (up * 255).round().clamp(0, 255).to(torch.uint8))  # view 0 = camera_keys[0]
+    torch.testing.assert_close(td[K.STATE], batch["observation.state"][:, 1])  # the state at t
+    assert not td[K.TRACK_MASK][1].any() and td[K.TRACK_MASK][0].all()  # tracked camera = wrist, its padding
+    assert not td[K.FUTURE_MASK][1] and td[K.FUTURE_MASK][0] and not td[K.ACTION_MASK][1, 1:].any()
+    with pytest.raises(ValueError, match=rf"key '{wrist}': expected a clip \[B, 21, 3, H, W\]"):
+        lerobot_batch_to_jopat({**batch, wrist: frames[wrist][:, 0]}, cfg, LucasKanadeTracker(), query_grid(64, 64, 10))
+    with pytest.raises(ValueError, match=r"policy.camera_keys \['observation.images.side'\] are not visual"):
+        JopatConfig(device="cpu", camera_keys=["observation.images.side"], input_features=cfg.input_features,
+                    output_features=cfg.output_features).validate_features()
+
+
 def policy_processors(policy):
     from lerobot.policies.factory import make_pre_post_processors
 
