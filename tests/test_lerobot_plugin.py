@@ -5,7 +5,8 @@ LeRobot's own ``LeRobotDataset`` (with the plugin's ``delta_timestamps``) draws 
 written with LeRobot's writer becomes a JOPAT batch whose actions, masks and tracks match what the
 test wrote (a texture sliding one pixel per frame: the true track is ``query + (k + 1, 0)``), and
 gives a finite loss; ``select_action`` replans every ``executed_prefix`` steps and executes the
-sampled chunk's prefix; LeRobot's ``save_pretrained`` / ``from_pretrained`` round-trips the actions.
+sampled chunk's prefix, and the TorchRL ``JOPATActor`` on ``policy.model`` samples the same chunk;
+LeRobot's ``save_pretrained`` / ``from_pretrained`` round-trips the actions.
 
 Slow: ``lerobot-train`` (the module behind the console script) trains 2 steps offline with
 ``--policy.type=jopat --policy.discover_packages_path=jopat_rl.lerobot``; ``lerobot-eval`` runs the
@@ -186,8 +187,10 @@ def test_two_cameras_state_and_the_episode_end():
     td = lerobot_batch_to_jopat(batch, cfg, LucasKanadeTracker(), query_grid(64, 64, 10))
     hist = td[K.PIXELS_HISTORY]
     assert hist.shape == (b, 2, 2, 3, 64, 64) and hist.dtype == torch.uint8
-    up = torch.nn.functional.interpolate(frames[wrist][:, 1], size=(64, 64), mode="bilinear", antialias=True)
-    assert torch.equal(hist[:, 1, 0], (up * 255).round().clamp(0, 255).to(torch.uint8))  # view 0 = camera_keys[0]
+    # view 0 = camera_keys[0], resized; the resize is torch's own (its rounding may differ by 1 between batch shapes)
+    up = torch.nn.functional.interpolate(frames[wrist][:, 1] * 255, size=(64, 64), mode="bilinear", antialias=True)
+    assert (hist[:, 1, 0].float() - up.round().clamp(0, 255)).abs().max() <= 1
+    assert (hist[:, 1, 0].float() - up).abs().mean() < 0.3
     torch.testing.assert_close(td[K.STATE], batch["observation.state"][:, 1])  # the state at t
     assert not td[K.TRACK_MASK][1].any() and td[K.TRACK_MASK][0].all()  # tracked camera = wrist, its padding
     assert not td[K.FUTURE_MASK][1] and td[K.FUTURE_MASK][0] and not td[K.ACTION_MASK][1, 1:].any()
@@ -228,6 +231,18 @@ def test_select_action_replans_every_executed_prefix(dataset):
     assert counts == [1, 2, 2, 2, 2, 3, 3, 3, 3]  # a new chunk at steps 4 and 8
     policy.reset()
     assert policy.replans == 0 and not policy._actions
+    # the TorchRL front door on the same module gives the same chunk for the same noise
+    from tensordict import TensorDict
+
+    from jopat_rl.modules import JOPATActor
+
+    obs = _obs(size=SIZE)  # at image_size: no resize, so the uint8 frames are exact
+    torch.manual_seed(5)
+    chunk = policy.predict_action_chunk(obs)
+    frame = (obs[CAM] * 255).round().to(torch.uint8)
+    td = TensorDict({"pixels_history": torch.stack([frame, frame], 1)}, [1])  # o_0 repeated, as CatFrames does
+    torch.manual_seed(5)
+    torch.testing.assert_close(JOPATActor(policy.model)(td)["action_chunk"], chunk, rtol=0, atol=0)
 
 
 def test_save_pretrained_round_trip(dataset, tmp_path):
