@@ -19,7 +19,12 @@ exact, opencv-safe commands). :func:`make_libero_env` gives:
 * 10 settle steps with the dummy action ``[0, 0, 0, 0, 0, 0, -1]`` after every reset;
 * the suite protocol: 50 fixed init states per task (``suite.get_task_init_states(i)``),
   walked in order (``init_state_mode="cycle"``) and a per-suite step limit
-  (:data:`LIBERO_MAX_STEPS`).
+  (:data:`LIBERO_MAX_STEPS`);
+* only the renders whose frames are used: the cameras the env returns (LIBERO's
+  ``OffScreenRenderEnv`` also renders ``robot0_eye_in_hand`` when no one reads it) and, during a reset,
+  only the last settle step's frame (``render_unused_cameras`` / ``render_discarded_frames``; the frames
+  are bitwise those of LIBERO's default path, ``tests/test_libero_render.py``; speed-up in
+  ``docs/performance.md``).
 
 Example (slow: 6-10 s to build):
     >>> env = make_libero_env("libero_spatial", task_id=0)  # doctest: +SKIP
@@ -34,13 +39,13 @@ import os
 
 import numpy as np
 import torch
-from torchrl.envs import Compose, EnvBase, InitTracker, RenameTransform, TransformedEnv
+from torchrl.envs import Compose, EnvBase, InitTracker, LiberoEnv, RenameTransform, TransformedEnv
 
 from jopat_rl.keys import PIXELS, STATE
 
 __all__ = ["make_libero_env", "LIBERO_MAX_STEPS", "LIBERO_SUITES", "libero_init_states", "libero_instruction",
            "libero_task_name", "libero_bddl_language", "libero_control_env", "libero_camera", "libero_tracker",
-           "replay_states"]
+           "replay_states", "RENDERED_CAMERAS_DEFAULT"]
 
 
 LIBERO_MAX_STEPS = {
@@ -52,6 +57,8 @@ LIBERO_MAX_STEPS = {
 }
 LIBERO_SUITES = {"Spatial": "libero_spatial", "Object": "libero_object", "Goal": "libero_goal", "Long": "libero_10"}
 SETTLE_STEPS = 10
+# The cameras LIBERO's ``ControlEnv`` renders at every step unless told otherwise (libero/envs/env_wrapper.py).
+RENDERED_CAMERAS_DEFAULT = ("agentview", "robot0_eye_in_hand")
 
 
 def _suite(task_suite: str):
@@ -110,7 +117,8 @@ def libero_task_name(task_names, task_suite: str, task_id: int, instruction: str
 def make_libero_env(task_suite: str = "libero_spatial", task_id: int = 0, *, image_size: int = 224,
                     frame_history: int = 2, init_state_mode: str = "cycle", init_state_id: int = 0,
                     max_steps: int | None = None, wrist_camera: str | None = None, flip_image: bool = True,
-                    config=None, **kwargs) -> EnvBase:
+                    config=None, render_unused_cameras: bool = False, render_discarded_frames: bool = False,
+                    **kwargs) -> EnvBase:
     """torchrl ``LiberoEnv`` for ``task_suite``/``task_id`` with the JOPAT keys and protocol.
 
     ``init_state_mode``: ``"cycle"`` walks the 50 fixed states (evaluation protocol),
@@ -118,16 +126,25 @@ def make_libero_env(task_suite: str = "libero_spatial", task_id: int = 0, *, ima
     ``config``: the policy's ``JOPATConfig``; task-conditioned, the env emits the ``"task_index"`` of
     this task in ``config.task_names`` (:func:`libero_task_name`), so one multi-task model runs every task
     of a suite. Extra keyword arguments go to ``LiberoEnv``.
+
+    Rendering (neither switch changes a frame the env returns; ``tests/test_libero_render.py``):
+    ``render_unused_cameras=True`` renders every camera of LIBERO's default list
+    (:data:`RENDERED_CAMERAS_DEFAULT`) at every step, as LIBERO does, instead of only the env's ``camera``
+    and ``wrist_camera``. ``render_discarded_frames=True`` renders at every sim step of a reset as LIBERO
+    does (the model reload's sensor checks, the forced observations of ``reset`` and ``set_init_state``,
+    settle steps 1 to 9), instead of only at the last settle step, whose frame is the one returned.
     """
     from jopat_rl.envs.rendering import default_headless_gl
 
     default_headless_gl()  # robosuite picks its GL backend when it is imported
-    from torchrl.envs import LiberoEnv
-
     suite = _suite(task_suite)
     if not 0 <= task_id < suite.n_tasks:
         raise ValueError(f"task_id must be in [0, {suite.n_tasks}) for {task_suite}, got {task_id}")
-    env = LiberoEnv(
+    env_kwargs = dict(kwargs.pop("env_kwargs", None) or {})
+    if not render_unused_cameras and "camera_names" not in env_kwargs:
+        camera = kwargs.get("camera", "agentview")
+        env_kwargs["camera_names"] = [camera] + ([wrist_camera] if wrist_camera not in (None, camera) else [])
+    env = (LiberoEnv if render_discarded_frames else _SettleRenderLiberoEnv)(
         task_suite,
         task_id,
         camera_height=image_size,
@@ -139,6 +156,7 @@ def make_libero_env(task_suite: str = "libero_spatial", task_id: int = 0, *, ima
         settle_steps=SETTLE_STEPS,
         max_episode_steps=int(max_steps or LIBERO_MAX_STEPS.get(task_suite, 520)),
         wrist_camera=wrist_camera,
+        env_kwargs=env_kwargs,
         **kwargs,
     )
     env = TransformedEnv(
@@ -162,6 +180,89 @@ def make_libero_env(task_suite: str = "libero_spatial", task_id: int = 0, *, ima
         for t in task_transforms(config, name):
             env.append_transform(t)
     return env
+
+
+# -- renders whose frames nobody reads ---------------------------------------------------------------
+class _RenderGate:
+    """A switch the camera sensors read: while ``skip`` is set they return a blank frame instead of
+    rendering. Only the sensor's output changes: robosuite's observable timers, the sim and the render
+    context see the same calls, so the next frame rendered is the one LIBERO would have rendered."""
+
+    def __init__(self):
+        self.skip = False
+        self.skipped = 0  # renders saved, for benchmarks/bench_libero_step.py
+
+    def wrap(self, sensor, shape):
+        blank = np.zeros(shape, np.uint8)
+
+        def gated(obs_cache):
+            if self.skip:
+                self.skipped += 1
+                return blank
+            return sensor(obs_cache)
+
+        gated.__modality__ = sensor.__modality__  # robosuite's ``@sensor`` tag, checked by ``Observable``
+        gated.__name__ = getattr(sensor, "__name__", "camera_rgb")
+        return gated
+
+
+def _install_render_gate(robosuite_env, gate: _RenderGate) -> None:
+    """Route ``robosuite_env``'s camera sensors through ``gate``.
+
+    robosuite rebuilds every sensor at each hard reset (``_setup_observables`` calls
+    ``_create_camera_sensors``, its per-camera hook), so the hook is wrapped on the instance, and the
+    sensors built at construction are swapped for gated ones (for ``hard_reset=False``, which keeps them). Our code because neither
+    robosuite nor torchrl's ``LiberoWrapper`` can skip a render."""
+    create = robosuite_env._create_camera_sensors
+
+    def create_gated(cam_name, cam_w, cam_h, cam_d, cam_segs, modality="image"):
+        sensors, names = create(cam_name, cam_w=cam_w, cam_h=cam_h, cam_d=cam_d, cam_segs=cam_segs,
+                                modality=modality)
+        if cam_d or cam_segs is not None:  # depth/segmentation ride on the RGB render: keep them real
+            return sensors, names
+        return [gate.wrap(s, (cam_h, cam_w, 3)) if n == f"{cam_name}_image" else s
+                for s, n in zip(sensors, names)], names
+
+    robosuite_env._create_camera_sensors = create_gated
+    for cam, w, h, d, segs in zip(robosuite_env.camera_names, robosuite_env.camera_widths,
+                                  robosuite_env.camera_heights, robosuite_env.camera_depths,
+                                  robosuite_env.camera_segmentations):
+        name = f"{cam}_image"
+        if name in robosuite_env._observables and not d and segs is None:
+            robosuite_env.modify_observable(name, "sensor", gate.wrap(robosuite_env._observables[name]._sensor, (h, w, 3)))
+
+
+class _SettleRenderLiberoEnv(LiberoEnv):
+    """torchrl's ``LiberoEnv`` that renders, during a reset, only the frame the reset returns: that of the
+    last settle step. LIBERO renders every camera at each of them (the hard reset's sensor checks, the
+    forced observations of ``reset`` and ``set_init_state``, 10 settle steps) and torchrl discards all
+    but the last. ``make_libero_env(render_discarded_frames=False)``, the default, builds this one."""
+
+    def _build_env(self, *args, **kwargs):
+        env = super()._build_env(*args, **kwargs)
+        self._render_gate = _RenderGate()
+        _install_render_gate(env.env, self._render_gate)
+        return env
+
+    def _reset(self, tensordict=None, **kwargs):
+        gate, settle = self._render_gate, self.settle_steps
+        if settle < 1:  # the frame comes from reset / set_init_state: render them
+            return super()._reset(tensordict, **kwargs)
+        ctrl, done = self._env, [0]
+        step = ctrl.step
+
+        def settle_step(action):
+            done[0] += 1
+            gate.skip = done[0] < settle  # render the last settle step: its frame is returned
+            return step(action)
+
+        gate.skip = True
+        ctrl.step = settle_step  # only for this reset: torchrl's ``_reset`` calls ``self._env.step``
+        try:
+            return super()._reset(tensordict, **kwargs)
+        finally:
+            del ctrl.step
+            gate.skip = False
 
 
 # -- state replay and the camera, for exact ground-truth tracks ------------------------------------
