@@ -296,7 +296,8 @@ def libero_camera(env, camera: str | None = None) -> dict:
     inner = base._env.env  # the robosuite environment
     name = base.camera if camera is None else camera
     if name not in inner.camera_names:
-        raise ValueError(f"camera {name!r}: this LIBERO env renders {list(inner.camera_names)}")
+        raise ValueError(f"camera {name!r}: this LIBERO env renders {list(inner.camera_names)} (make_libero_env "
+                         "renders only the cameras it returns: pass wrist_camera= or render_unused_cameras=True)")
     i = list(inner.camera_names).index(name)
     sim = inner.sim
     model, data = sim.model._model, sim.data._data
