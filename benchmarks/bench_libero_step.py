@@ -2,7 +2,7 @@
 speed-up of ``make_libero_env``'s render-skipping defaults over LIBERO's own rendering, in one run.
 
     MUJOCO_GL=egl python benchmarks/bench_libero_step.py [--steps 24] [--episodes 2] [--size 128] [--paper]
-        [--json PATH]
+        [--probes] [--json PATH]
 
 Two envs of ``libero_spatial`` task 0 are built and run episode by episode in turn (so machine load hits both
 alike), with the same seed, init state and policy:
@@ -16,6 +16,11 @@ alike), with the same seed, init state and policy:
 The policy is a *tiny* JOPAT (``JOPATConfig.tiny`` at the env's frame size, 7-d actions, learned task
 embedding, random weights): its time is that of a small network, not the paper's. ``--paper`` also times one
 full sample of the ``paper_architecture()`` stand-in at 224x224 (random weights, pooled-pixel latent).
+
+``--probes`` adds two measurements behind ``docs/envs.md``'s "not offered": the anatomy of one render
+(``mjv_updateScene``, ``mjr_render`` with and without reflections, ``mjr_readPixels``; the scene's mesh vertex
+count) and ``env_kwargs={"hard_reset": False}`` (reset time, and whether 3 episodes match LIBERO's states and
+frames).
 
 Timings are exclusive (a ``sim.forward`` inside the controller counts as physics, not twice) and come from
 wrapping robosuite's ``MjSim.step``/``forward``/``render`` and ``RobotEnv._pre_action`` for the run; "the
@@ -150,6 +155,74 @@ def time_full_sample(cfg, td, reps: int = 1) -> float:
     return (time.perf_counter() - t0) / reps
 
 
+def render_anatomy(env, size: int, reps: int = 5) -> list[str]:
+    """ms of each stage of one agent-view render at the env's current state, reflections on and off."""
+    import mujoco
+    from OpenGL import GL
+
+    from jopat_rl.envs.libero import libero_control_env
+
+    sim = libero_control_env(env).sim
+    m, d, ctx = sim.model._model, sim.data._data, sim._render_context_offscreen
+    cam = mujoco.MjvCamera()
+    cam.type, cam.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA,
+                                                                                   "agentview")
+    rect, rgb = mujoco.MjrRect(0, 0, size, size), np.empty((size, size, 3), np.uint8)
+
+    def ms(fn):
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            fn()
+        return (time.perf_counter() - t0) / reps * 1e3
+
+    update = ms(lambda: mujoco.mjv_updateScene(m, d, ctx.vopt, ctx.pert, cam, mujoco.mjtCatBit.mjCAT_ALL, ctx.scn))
+    render = ms(lambda: (mujoco.mjr_render(rect, ctx.scn, ctx.con), GL.glFinish()))
+    read = ms(lambda: mujoco.mjr_readPixels(rgb, None, rect, ctx.con))
+    flag = mujoco.mjtRndFlag.mjRND_REFLECTION
+    ctx.scn.flags[flag] = 0
+    try:
+        no_refl = ms(lambda: (mujoco.mjr_render(rect, ctx.scn, ctx.con), GL.glFinish()))
+    finally:
+        ctx.scn.flags[flag] = 1
+    renderer = GL.glGetString(GL.GL_RENDERER).decode()
+    return [f"one {size}x{size} agent-view render ({renderer}; {m.nmeshvert} mesh vertices, {ctx.scn.ngeom} "
+            f"visible geoms, MSAA {m.vis.quality.offsamples}x, offscreen buffer {ctx.con.offWidth}x"
+            f"{ctx.con.offHeight}): mjv_updateScene {update:.2f} ms, mjr_render {render:.0f} ms (reflections off: "
+            f"{no_refl:.0f} ms, frames change), mjr_readPixels {read:.2f} ms"]
+
+
+def soft_reset_probe(size: int, episodes: int = 3) -> list[str]:
+    """``hard_reset=False`` against LIBERO's hard reset: reset seconds and equality of states and frames."""
+    from jopat_rl.envs.libero import make_libero_env
+
+    action = torch.tensor([0.3, -0.2, 0.1, 0.0, 0.0, 0.1, -1.0])
+    envs = [make_libero_env("libero_spatial", 0, image_size=size, frame_history=0, env_kwargs=kw)
+            for kw in ({}, {"hard_reset": False})]
+    out = []
+    try:
+        for ep in range(episodes):
+            res = []
+            for env in envs:
+                np.random.seed(ep)
+                t0 = time.perf_counter()
+                td = env.reset()
+                dt = time.perf_counter() - t0
+                pix, st = [td["pixels"]], [td["state"]]
+                for _ in range(5):
+                    td = env.step(td.set("action", action))["next"]
+                    pix.append(td["pixels"])
+                    st.append(td["state"])
+                res.append((dt, torch.stack(pix), torch.stack(st)))
+            (t_h, p_h, s_h), (t_s, p_s, s_s) = res
+            out.append(f"hard_reset=False, episode {ep}: reset {t_h:.2f} -> {t_s:.2f} s ({t_h / t_s:.1f}x); states "
+                       f"equal {torch.equal(s_h, s_s)}, frames equal {torch.equal(p_h, p_s)} "
+                       f"({int((p_h != p_s).sum())} values differ)")
+    finally:
+        for env in envs:
+            env.close()
+    return out
+
+
 def _commit() -> str:
     try:
         root = Path(__file__).resolve().parents[1]
@@ -209,6 +282,7 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=2)
     p.add_argument("--size", type=int, default=128, help="frame size (LIBERO's datasets: 128)")
     p.add_argument("--paper", action="store_true", help="also one full sample of paper_architecture() at 224")
+    p.add_argument("--probes", action="store_true", help="also the render anatomy and the hard_reset=False probe")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     torch.set_num_threads(1)  # the shared 2-core machine: more threads oversubscribe it
@@ -270,8 +344,14 @@ def main(argv=None):
                      f"{args.size}; paper_architecture() stand-in {paper_s:.2f} s at {big.image_size} "
                      f"({big.num_inference_steps} DDIM steps), {paper_s / big.executed_prefix * 1e3:.0f} ms "
                      "per env step amortised")
+    if args.probes:
+        np.random.seed(0)
+        envs["defaults"].reset()
+        lines += render_anatomy(envs["defaults"], args.size)
     for env in envs.values():
         env.close()
+    if args.probes:
+        lines += soft_reset_probe(args.size)
     print("\n".join(lines))
     if args.json is not None:
         from jopat_rl.atomic import atomic_write
