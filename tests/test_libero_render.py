@@ -1,5 +1,5 @@
-"""LIBERO frames are a function of the MuJoCo state, and the render-skipping defaults of ``make_libero_env``
-change none of them.
+"""A LIBERO frame is a function of the MuJoCo state (and the fixture poses of the reset), and the render-skipping
+defaults of ``make_libero_env`` change no frame.
 
 The reference is LIBERO's own path: ``make_libero_env(render_unused_cameras=True, render_discarded_frames=True)``
 renders every camera of ``OffScreenRenderEnv``'s default list at every sim step that LIBERO renders at, as the

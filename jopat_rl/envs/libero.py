@@ -130,9 +130,9 @@ def make_libero_env(task_suite: str = "libero_spatial", task_id: int = 0, *, ima
     Rendering (neither switch changes a frame the env returns; ``tests/test_libero_render.py``):
     ``render_unused_cameras=True`` renders every camera of LIBERO's default list
     (:data:`RENDERED_CAMERAS_DEFAULT`) at every step, as LIBERO does, instead of only the env's ``camera``
-    and ``wrist_camera``. ``render_discarded_frames=True`` renders at every sim step of a reset as LIBERO
-    does (the model reload's sensor checks, the forced observations of ``reset`` and ``set_init_state``,
-    settle steps 1 to 9), instead of only at the last settle step, whose frame is the one returned.
+    and ``wrist_camera``. ``render_discarded_frames=True`` renders, as LIBERO does, the 14 frames per camera
+    of a reset (the model reload's sensor checks, the forced observations of ``reset`` and
+    ``set_init_state``, the 10 settle steps), instead of only the last settle step's, the one returned.
     """
     from jopat_rl.envs.rendering import default_headless_gl
 
