@@ -17,10 +17,10 @@ The policy is a *tiny* JOPAT (``JOPATConfig.tiny`` at the env's frame size, 7-d 
 embedding, random weights): its time is that of a small network, not the paper's. ``--paper`` also times one
 full sample of the ``paper_architecture()`` stand-in at 224x224 (random weights, pooled-pixel latent).
 
-``--probes`` adds two measurements behind ``docs/envs.md``'s "not offered": the anatomy of one render
-(``mjv_updateScene``, ``mjr_render`` with and without reflections, ``mjr_readPixels``; the scene's mesh vertex
-count) and ``env_kwargs={"hard_reset": False}`` (reset time, and whether 3 episodes match LIBERO's states and
-frames).
+``--probes`` adds the measurements behind ``docs/envs.md``'s "not offered" and its fixture caveat: the anatomy
+of one render (``mjv_updateScene``, ``mjr_render`` with and without reflections, ``mjr_readPixels``; the
+scene's mesh vertex count), how far a reset moves the fixtures (not in the flattened state), and
+``env_kwargs={"hard_reset": False}`` (reset time, and whether 3 episodes match LIBERO's states and frames).
 
 Timings are exclusive (a ``sim.forward`` inside the controller counts as physics, not twice) and come from
 wrapping robosuite's ``MjSim.step``/``forward``/``render`` and ``RobotEnv._pre_action`` for the run; "the
@@ -178,17 +178,39 @@ def render_anatomy(env, size: int, reps: int = 5) -> list[str]:
     update = ms(lambda: mujoco.mjv_updateScene(m, d, ctx.vopt, ctx.pert, cam, mujoco.mjtCatBit.mjCAT_ALL, ctx.scn))
     render = ms(lambda: (mujoco.mjr_render(rect, ctx.scn, ctx.con), GL.glFinish()))
     read = ms(lambda: mujoco.mjr_readPixels(rgb, None, rect, ctx.con))
+    mujoco.mjr_render(rect, ctx.scn, ctx.con)
+    mujoco.mjr_readPixels(rgb, None, rect, ctx.con)
+    with_refl = rgb.copy()
     flag = mujoco.mjtRndFlag.mjRND_REFLECTION
     ctx.scn.flags[flag] = 0
     try:
         no_refl = ms(lambda: (mujoco.mjr_render(rect, ctx.scn, ctx.con), GL.glFinish()))
+        mujoco.mjr_readPixels(rgb, None, rect, ctx.con)
     finally:
         ctx.scn.flags[flag] = 1
+    changed = int((rgb != with_refl).sum())
     renderer = GL.glGetString(GL.GL_RENDERER).decode()
     return [f"one {size}x{size} agent-view render ({renderer}; {m.nmeshvert} mesh vertices, {ctx.scn.ngeom} "
             f"visible geoms, MSAA {m.vis.quality.offsamples}x, offscreen buffer {ctx.con.offWidth}x"
             f"{ctx.con.offHeight}): mjv_updateScene {update:.2f} ms, mjr_render {render:.0f} ms (reflections off: "
-            f"{no_refl:.0f} ms, frames change), mjr_readPixels {read:.2f} ms"]
+            f"{no_refl:.0f} ms, {changed} of {rgb.size} values change), mjr_readPixels {read:.2f} ms"]
+
+
+def fixture_probe(env) -> list[str]:
+    """The same flattened state after resets with two seeds: how far the fixtures moved, how many values differ."""
+    from jopat_rl.envs.libero import libero_control_env, replay_states
+
+    ctrl = libero_control_env(env)
+    np.random.seed(0)
+    env.reset()
+    state, pos0 = ctrl.get_sim_state(), np.array(ctrl.sim.model.body_pos)
+    first = replay_states(env, state[None])["pixels"]
+    np.random.seed(1)
+    env.reset()
+    moved = float(np.abs(np.array(ctrl.sim.model.body_pos) - pos0).max())
+    again = replay_states(env, state[None])["pixels"]
+    return [f"fixtures: the same state after resets with seeds 0 and 1: body_pos moved up to {moved * 1e3:.1f} mm, "
+            f"{int((first != again).sum())} of {first.numel()} frame values differ"]
 
 
 def soft_reset_probe(size: int, episodes: int = 3) -> list[str]:
@@ -348,6 +370,7 @@ def main(argv=None):
         np.random.seed(0)
         envs["defaults"].reset()
         lines += render_anatomy(envs["defaults"], args.size)
+        lines += fixture_probe(envs["defaults"])
     for env in envs.values():
         env.close()
     if args.probes:
