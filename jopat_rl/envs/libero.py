@@ -249,7 +249,7 @@ class _SettleRenderLiberoEnv(LiberoEnv):
         if settle < 1:  # the frame comes from reset / set_init_state: render them
             return super()._reset(tensordict, **kwargs)
         ctrl, done = self._env, [0]
-        step = ctrl.step
+        step, own = ctrl.step, vars(ctrl).get("step")  # ``own``: a wrapper someone set on the instance
 
         def settle_step(action):
             done[0] += 1
@@ -261,7 +261,10 @@ class _SettleRenderLiberoEnv(LiberoEnv):
         try:
             return super()._reset(tensordict, **kwargs)
         finally:
-            del ctrl.step
+            if own is None:
+                del ctrl.step
+            else:
+                ctrl.step = own
             gate.skip = False
 
 
