@@ -9,6 +9,18 @@ exact, opencv-safe commands). :func:`make_libero_env` gives:
 * ``"state"`` float: end-effector position, quaternion and gripper qpos;
 * ``("next", "success")``; ``"pixels_history"`` ``[2, 3, H, W]`` (``CatFrames``, ``dim=-4``)
   when ``frame_history=2`` (default);
+* two cameras, for a ``JOPATConfig.num_views = 2`` model (``config=cfg``, or
+  ``cameras=("agentview", "robot0_eye_in_hand")``): ``"views"`` uint8 ``[2, 3, H, W]`` (view 0 =
+  ``"pixels"``, view 1 = the wrist camera, torchrl's ``("observation", "wrist_image")``), both at
+  ``image_size`` and both rotated by 180 degrees (torchrl's ``flip_image`` applies to every camera), and
+  ``"pixels_history"`` ``[2, 2, 3, H, W]`` (time first, then view: the training layout). That is the
+  orientation the model trains on: :class:`~jopat_rl.data.libero_hdf5.LiberoHDF5Source` rotates the
+  raw HDF5 ``obs/agentview_rgb`` and ``obs/eye_in_hand_rgb`` (robosuite's bottom-up renders) by 180
+  degrees, and the community LeRobot conversions (``observation.images.image`` / ``wrist_image``, from
+  OpenVLA's regenerated data) store both cameras rotated by 180 degrees, as OpenVLA's evaluation feeds
+  them (``tests/test_multiview_envs.py`` checks the env against the raw robosuite renders). A model whose
+  ``num_views`` differs from the env's cameras is refused when the env is built
+  (:class:`~jopat_rl.transforms.ViewCheck`);
 * the task: ``"language_instruction"``, the task's instruction string (a non-tensor entry of the
   observation spec, from torchrl's ``LiberoEnv``), and, given a task-conditioned ``config``
   (``JOPATConfig.task_conditioning != "none"``), ``"task_index"``: the instruction's index in
@@ -39,13 +51,13 @@ import os
 
 import numpy as np
 import torch
-from torchrl.envs import Compose, EnvBase, InitTracker, LiberoEnv, RenameTransform, TransformedEnv
+from torchrl.envs import Compose, EnvBase, InitTracker, LiberoEnv, RenameTransform, Stack, TransformedEnv
 
-from jopat_rl.keys import PIXELS, STATE
+from jopat_rl.keys import PIXELS, STATE, VIEWS
 
 __all__ = ["make_libero_env", "LIBERO_MAX_STEPS", "LIBERO_SUITES", "libero_init_states", "libero_instruction",
            "libero_task_name", "libero_bddl_language", "libero_control_env", "libero_camera", "libero_tracker",
-           "replay_states", "RENDERED_CAMERAS_DEFAULT"]
+           "replay_states", "libero_reset_from_xml", "libero_model_xml", "RENDERED_CAMERAS_DEFAULT"]
 
 
 LIBERO_MAX_STEPS = {
@@ -118,14 +130,18 @@ def make_libero_env(task_suite: str = "libero_spatial", task_id: int = 0, *, ima
                     frame_history: int = 2, init_state_mode: str = "cycle", init_state_id: int = 0,
                     max_steps: int | None = None, wrist_camera: str | None = None, flip_image: bool = True,
                     config=None, render_unused_cameras: bool = False, render_discarded_frames: bool = False,
-                    **kwargs) -> EnvBase:
+                    cameras=None, **kwargs) -> EnvBase:
     """torchrl ``LiberoEnv`` for ``task_suite``/``task_id`` with the JOPAT keys and protocol.
 
     ``init_state_mode``: ``"cycle"`` walks the 50 fixed states (evaluation protocol),
     ``"fixed"`` always uses ``init_state_id``, ``"random"`` samples them.
     ``config``: the policy's ``JOPATConfig``; task-conditioned, the env emits the ``"task_index"`` of
     this task in ``config.task_names`` (:func:`libero_task_name`), so one multi-task model runs every task
-    of a suite. Extra keyword arguments go to ``LiberoEnv``.
+    of a suite; with ``config.num_views = 2`` the env emits both default cameras
+    (:data:`RENDERED_CAMERAS_DEFAULT`, see the module docstring), and its history is ``config.obs_history``
+    frames. ``cameras``: the cameras explicitly (one or two; the second is torchrl's ``wrist_camera``).
+    A ``config`` whose ``num_views`` does not match the cameras is refused here (``ValueError`` naming both).
+    Extra keyword arguments go to ``LiberoEnv``.
 
     Rendering (neither switch changes a frame the env returns; ``tests/test_libero_render.py``):
     ``render_unused_cameras=True`` renders every camera of LIBERO's default list
@@ -140,6 +156,21 @@ def make_libero_env(task_suite: str = "libero_spatial", task_id: int = 0, *, ima
     suite = _suite(task_suite)
     if not 0 <= task_id < suite.n_tasks:
         raise ValueError(f"task_id must be in [0, {suite.n_tasks}) for {task_suite}, got {task_id}")
+    if cameras is None and config is not None and getattr(config, "num_views", 1) > 1:
+        cameras = RENDERED_CAMERAS_DEFAULT[: config.num_views]
+    if cameras is not None:
+        cameras = (cameras,) if isinstance(cameras, str) else tuple(cameras)
+        if not 1 <= len(cameras) <= 2:  # torchrl's LiberoEnv exposes a camera and a wrist camera
+            raise ValueError(f"cameras: one or two LIBERO cameras (camera, wrist camera), got {list(cameras)}")
+        if kwargs.get("camera", cameras[0]) != cameras[0] or wrist_camera not in (None, *cameras[1:]):
+            raise ValueError(f"cameras={list(cameras)} disagrees with camera={kwargs.get('camera')!r} / "
+                             f"wrist_camera={wrist_camera!r}")
+        kwargs["camera"] = cameras[0]
+        wrist_camera = cameras[1] if len(cameras) == 2 else wrist_camera
+    if config is not None:  # refuse a camera count the model cannot read before the 6-10 s build
+        from jopat_rl.transforms import check_num_views
+
+        check_num_views(config, cameras if cameras is not None else [kwargs.get("camera", "agentview")])
     env_kwargs = dict(kwargs.pop("env_kwargs", None) or {})
     if not render_unused_cameras and "camera_names" not in env_kwargs:
         camera = kwargs.get("camera", "agentview")
@@ -159,18 +190,31 @@ def make_libero_env(task_suite: str = "libero_spatial", task_id: int = 0, *, ima
         env_kwargs=env_kwargs,
         **kwargs,
     )
+    stack = []
+    if cameras is not None and len(cameras) == 2:  # both frames, rotated alike by torchrl's flip_image
+        stack = [Stack(in_keys=[PIXELS, ("observation", "wrist_image")], out_key=VIEWS, dim=-4, del_keys=False)]
     env = TransformedEnv(
         env,
         Compose(
             RenameTransform(in_keys=[("observation", "image"), ("observation", "state")],
                             out_keys=[PIXELS, STATE], create_copy=False),
+            *stack,
             InitTracker(),
         ),
     )
-    if frame_history:
-        from jopat_rl.transforms import with_policy_transforms
+    from jopat_rl.transforms import ViewCheck, with_policy_transforms
 
-        env = with_policy_transforms(env, frame_history)
+    if config is not None and frame_history and int(frame_history) not in (2, config.obs_history):
+        raise ValueError(f"frame_history={frame_history} but the model's obs_history is {config.obs_history}")
+    try:
+        if frame_history:
+            env = with_policy_transforms(env, config if config is not None else frame_history)
+        elif config is not None:
+            env.append_transform(ViewCheck(getattr(config, "num_views", 1)))
+        env.observation_spec  # noqa: B018 - runs the ViewCheck now, before any episode
+    except ValueError:
+        env.close()
+        raise
     if config is not None and getattr(config, "task_conditioning", "none") != "none":
         from jopat_rl.transforms import task_transforms
 
@@ -325,7 +369,54 @@ def libero_tracker(env, **kwargs):
                                  flip_y=cam["flip_y"], scene_option=cam["scene_option"], **kwargs)
 
 
-def replay_states(env, states, *, wrist: bool = False, observe=None) -> dict:
+def libero_model_xml(env) -> str:
+    """The MuJoCo XML of ``env``'s current scene (``sim.model.get_xml()``, what robosuite's
+    ``DataCollectionWrapper`` and LIBERO's demo files store as ``data/demo_<i>`` attribute ``model_file``).
+    It holds what the flattened ``states`` lack: the poses of the joint-less fixtures (cabinets, stoves,
+    ...), which each reset draws from numpy's global RNG. Read it after the reset that starts the demo."""
+    return str(libero_control_env(env).env.sim.model.get_xml())
+
+
+def _localize_model_xml(xml: str) -> str:
+    """``xml``'s mesh and texture paths pointed at this machine's robosuite and LIBERO assets (a demo file
+    written elsewhere names the writer's paths). robosuite's part is LIBERO's ``postprocess_model_xml``
+    (robosuite's own ``edit_model_xml`` fails on LIBERO's asset paths); LIBERO's assets are re-rooted at
+    ``get_libero_path("assets")`` by the path after their last ``assets`` folder, when that file exists."""
+    import xml.etree.ElementTree as ET
+
+    from libero.libero import get_libero_path
+    from libero.libero.envs.utils import postprocess_model_xml
+
+    xml = postprocess_model_xml(xml, {})
+    assets = get_libero_path("assets")
+    root = ET.fromstring(xml)
+    changed = False
+    for elem in root.find("asset") or []:
+        path = elem.get("file")
+        if not path or os.path.exists(path) or "assets" not in path.split("/"):
+            continue
+        parts = path.split("/")
+        tail = parts[max(i for i, p in enumerate(parts) if p == "assets") + 1:]
+        local = os.path.join(assets, *tail)
+        if os.path.exists(local):
+            elem.set("file", local)
+            changed = True
+    return ET.tostring(root, encoding="utf8").decode("utf8") if changed else xml
+
+
+def libero_reset_from_xml(env, model_xml: str) -> None:
+    """Rebuild ``env``'s scene from a demo's ``model_file`` XML (:func:`libero_model_xml`), as robosuite's
+    ``playback_demonstrations_from_hdf5.py`` and LIBERO's ``create_dataset.py`` do before setting the
+    demo's states: ``reset_from_xml_string`` (a deterministic reset: no fixture or object placement is
+    drawn) then ``sim.reset()``. The fixtures then stand where they stood when the demo was recorded,
+    whatever seed the env was reset with. LIBERO rebuilds the MuJoCo model here: build trackers after it.
+    Set a state (:func:`replay_states`) before reading frames; reset the env before stepping on."""
+    inner = libero_control_env(env).env
+    inner.reset_from_xml_string(_localize_model_xml(model_xml))
+    inner.sim.reset()
+
+
+def replay_states(env, states, *, wrist: bool = False, observe=None, model_xml: str | None = None) -> dict:
     """Re-render recorded LIBERO simulator states (``[T, D]``: ``sim.get_state().flatten()``, as in
     LIBERO's HDF5 ``states``) in ``env``, in the env's own (upright) image convention.
 
@@ -335,9 +426,20 @@ def replay_states(env, states, *, wrist: bool = False, observe=None) -> dict:
     ``wrist_camera``) and ``"frames"`` (``observe(mj_data)`` per state, e.g.
     :meth:`~jopat_rl.tracks.sim_ground_truth.SimGroundTruthTracker.observe`). The env is left at the last
     state; reset it before stepping on. ``D`` must match the env's model (same task and robosuite).
+
+    ``model_xml``: the demo's ``model_file`` (:func:`libero_model_xml`); the scene is first rebuilt from it
+    (:func:`libero_reset_from_xml`), so the joint-less fixtures stand where the demo had them and the
+    frames are the recorded ones; without it they stand where the env's last reset put them (numpy's
+    global RNG), which the flattened states cannot undo (``tests/test_libero_hdf5.py``). ``observe`` must
+    then be bound to the rebuilt model: build the tracker after :func:`libero_reset_from_xml` instead.
     """
     base = _libero_wrapper(env)
     ctrl = base._env
+    if model_xml is not None:
+        if observe is not None:
+            raise ValueError("replay_states(model_xml=..., observe=...): the tracker would watch the model the XML "
+                             "reset replaces; call libero_reset_from_xml(env, xml), build the tracker, then replay")
+        libero_reset_from_xml(env, model_xml)
     states = np.asarray(states, np.float64)
     sim = ctrl.sim
     want = 1 + sim.model.nq + sim.model.nv  # time, qpos, qvel

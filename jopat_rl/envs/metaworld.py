@@ -6,7 +6,12 @@ The env follows the jopat-rl key contract (:mod:`jopat_rl.keys`):
   by 180 degrees so they come out upright);
 * ``"state"``   float32 ``[39]``, Meta-World's raw observation (hand, gripper, objects,
   previous frame, goal), which the scripted experts read;
-* ``("next", "success")`` bool ``[1]``.
+* ``("next", "success")`` bool ``[1]``;
+* with several cameras (``cameras=("corner", "gripperPOV")``, for a ``JOPATConfig.num_views = 2``
+  model): ``"views"`` uint8 ``[V, 3, H, W]``, every camera at the same size, each upright by the rule
+  above (``corner*`` rotated, ``gripperPOV`` as rendered), in the given order; ``"pixels"`` is view 0
+  (the tracked camera, whose ``"sim"`` camera entries are given), and ``frame_history`` stacks ``"views"``
+  into ``"pixels_history"`` ``[N, V, 3, H, W]``, the layout the model trains on.
 
 An episode is ``terminated`` on success (unless ``terminate_on_success=False``) and
 ``truncated`` after ``max_steps`` (500 by default, Meta-World's horizon).
@@ -64,7 +69,7 @@ from jopat_rl.envs.specs import (
     step_flags,
     success_spec,
 )
-from jopat_rl.keys import PIXELS, STATE, SUCCESS
+from jopat_rl.keys import PIXELS, STATE, SUCCESS, VIEWS
 
 __all__ = ["MetaWorldEnv", "make_metaworld_env", "METAWORLD_CAMERAS"]
 
@@ -90,6 +95,8 @@ class MetaWorldEnv(EnvBase):
         task: Meta-World task name, e.g. ``"reach-v3"``.
         seed: Seeds ``metaworld.MT1`` (the 50 layouts) and the layout-picking RNG.
         camera: one of :data:`METAWORLD_CAMERAS`.
+        cameras: several of them (``"views"`` ``[V, 3, H, W]``, view 0 = ``"pixels"``), in place of
+            ``camera``; ``rotate_180`` (or its ``corner*`` default) applies to each camera.
         image_size: ``int`` or ``(H, W)``; 224 by default.
         max_steps: episode horizon, 500 (Meta-World's ``max_path_length``) by default.
         pixels: render ``"pixels"``; ``False`` gives a much faster state-only env.
@@ -128,17 +135,26 @@ class MetaWorldEnv(EnvBase):
         sim_state: bool = False,
         device: str | torch.device = "cpu",
         perturbations: Sequence = (),
+        cameras: Sequence[str] | None = None,
     ):
         super().__init__(device=device, batch_size=torch.Size([]))
         default_headless_gl()
-        if camera not in METAWORLD_CAMERAS:
-            raise ValueError(f"camera must be one of {METAWORLD_CAMERAS}, got {camera!r}")
+        if isinstance(cameras, str):
+            cameras = [cameras]
+        cameras = tuple(cameras) if cameras is not None else (camera,)
+        if not cameras:
+            raise ValueError("cameras must name at least one camera")
+        for cam in cameras:
+            if cam not in METAWORLD_CAMERAS:
+                raise ValueError(f"camera must be one of {METAWORLD_CAMERAS}, got {cam!r}")
         self.task = task
-        self.camera = camera
+        self.cameras = cameras  # view 0 is the tracked camera, "pixels"
+        self.camera = camera = cameras[0]
         self.height, self.width = image_hw(image_size)
         self.use_pixels = pixels
         self.terminate_on_success = terminate_on_success
         self.rotate_180 = camera.startswith("corner") if rotate_180 is None else bool(rotate_180)
+        self._rotations = tuple(c.startswith("corner") if rotate_180 is None else bool(rotate_180) for c in cameras)
         self.use_sim_state = sim_state
         self.fast_render = fast_render
         try:
@@ -168,6 +184,9 @@ class MetaWorldEnv(EnvBase):
         }
         if self.use_pixels:
             obs[PIXELS] = pixels_spec(self.height, self.width, self.device)
+            if len(self.cameras) > 1:
+                obs[VIEWS] = Bounded(0, 255, shape=(len(self.cameras), 3, self.height, self.width), dtype=torch.uint8,
+                                     device=self.device)
         if self.use_sim_state:
             obs[SIM_STATE] = sim_state_spec(self._env.model, self.device)
         self.observation_spec = Composite(obs, device=self.device)
@@ -208,13 +227,16 @@ class MetaWorldEnv(EnvBase):
         """The underlying ``mujoco.MjData``."""
         return self._env.data
 
-    def render_rgb(self) -> np.ndarray:
-        """The current frame as ``uint8 [H, W, 3]`` (upright)."""
+    def render_rgb(self, camera: str | None = None) -> np.ndarray:
+        """The current frame of ``camera`` (default: view 0, ``"pixels"``) as ``uint8 [H, W, 3]`` (upright)."""
+        camera = self.camera if camera is None else camera
+        if camera not in self.cameras:
+            raise ValueError(f"camera {camera!r}: this env renders {list(self.cameras)}")
         if self._renderer is None:
             self._renderer = make_renderer(self._env.model, self.height, self.width, fast=self.fast_render)
-        self._renderer.update_scene(self._env.data, camera=self.camera)
+        self._renderer.update_scene(self._env.data, camera=camera)
         img = self._renderer.render()
-        if self.rotate_180:
+        if self._rotations[self.cameras.index(camera)]:
             img = img[::-1, ::-1]
         return np.ascontiguousarray(img)
 
@@ -224,7 +246,10 @@ class MetaWorldEnv(EnvBase):
             SUCCESS: torch.tensor([success], dtype=torch.bool, device=self.device),
         }
         if self.use_pixels:
-            out[PIXELS] = torch.from_numpy(self.render_rgb()).permute(2, 0, 1).contiguous().to(self.device)
+            views = [torch.from_numpy(self.render_rgb(c)).permute(2, 0, 1) for c in self.cameras]
+            out[PIXELS] = views[0].contiguous().to(self.device)
+            if len(views) > 1:
+                out[VIEWS] = torch.stack(views).to(self.device)
         if self.use_sim_state:
             out[SIM_STATE] = read_sim_state(self._env.model, self._env.data, self.camera, self.height, self.width,
                                             self.rotate_180, self.device)
@@ -278,12 +303,17 @@ def make_metaworld_env(
     image_size: int | Sequence[int] = 224,
     *,
     frame_history: int = 0,
+    config=None,
     **kwargs,
 ) -> EnvBase:
     """Build a :class:`MetaWorldEnv`; optionally add the two-frame ``"pixels_history"``.
 
     ``frame_history=N`` (N >= 2) appends torchrl ``CatFrames(N, dim=-4)`` writing
-    ``"pixels_history"`` ``uint8 [N, 3, H, W]`` (see :func:`jopat_rl.transforms.frame_history`).
+    ``"pixels_history"`` ``uint8 [N, 3, H, W]`` (see :func:`jopat_rl.transforms.frame_history`);
+    with ``cameras=[...]`` (several) it stacks ``"views"`` instead: ``[N, V, 3, H, W]``.
+    ``config``: the policy's ``JOPATConfig``; the env then gets the policy transforms of that config
+    (its ``obs_history``, when ``frame_history`` is not given) and is checked against its
+    ``num_views`` here, before any episode (:class:`~jopat_rl.transforms.ViewCheck`).
     Other keyword arguments go to :class:`MetaWorldEnv`.
 
     Example:
@@ -291,10 +321,27 @@ def make_metaworld_env(
         >>> env.reset()["pixels_history"].shape
         torch.Size([2, 3, 64, 64])
         >>> env.close()
+        >>> env = make_metaworld_env("push-v3", image_size=64, frame_history=2, cameras=["corner", "gripperPOV"])
+        >>> env.reset()["pixels_history"].shape  # [T, V, 3, H, W]
+        torch.Size([2, 2, 3, 64, 64])
+        >>> env.close()
     """
+    if config is not None:  # refuse a camera count the model cannot read before building anything
+        from jopat_rl.transforms import check_num_views
+
+        cams = kwargs.get("cameras")
+        check_num_views(config, [cams] if isinstance(cams, str) else list(cams or [camera]))
     env: EnvBase = MetaWorldEnv(task=task, seed=seed, camera=camera, image_size=image_size, **kwargs)
-    if frame_history:
+    if frame_history or config is not None:
         from jopat_rl.transforms import with_policy_transforms
 
-        env = with_policy_transforms(env, frame_history)
+        history = config if config is not None else frame_history
+        if config is not None and frame_history and int(frame_history) != config.obs_history:
+            raise ValueError(f"frame_history={frame_history} but the model's obs_history is {config.obs_history}")
+        try:
+            env = with_policy_transforms(env, history)
+            env.observation_spec  # noqa: B018 - runs the ViewCheck now, before any episode
+        except ValueError:
+            env.close()
+            raise
     return env
