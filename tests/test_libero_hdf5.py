@@ -291,6 +291,68 @@ def test_libero_replay_rerenders_the_recorded_frames_and_tracks_are_exact(libero
 
 @pytest.mark.slow
 @needs_h5py
+def test_libero_replay_with_model_file_reproduces_the_demo_scene_after_another_seed(tmp_path, one_thread):
+    """LIBERO's fixtures have no joints: each reset places them from numpy's global RNG and the flattened
+    states cannot move them back. The demo's ``model_file`` XML (robosuite's playback) restores them.
+    References: the recorded states replayed in the recording env's own scene (before any other reset);
+    the XML replay in that same scene (seed 0), which the seed-1 XML replay must equal bitwise; and, looser,
+    the live frames of the recording (one physics substep behind their states). The XML stores poses to
+    ~6 significant digits (body positions move by <= 5e-7 m), so the XML scene and the original one
+    differ by 1 grey level at a few edge pixels; the fixtures' move without the XML is far larger."""
+    pytest.importorskip("libero")
+    from jopat_rl.data.libero_hdf5 import libero_task_metadata, record_libero_demo
+    from jopat_rl.envs.libero import libero_reset_from_xml, make_libero_env, replay_states
+
+    S, T = 64, 6
+    env = make_libero_env(SUITE, TASK, image_size=S, frame_history=0, init_state_mode="fixed", init_state_id=0)
+    try:
+        np.random.seed(0)  # the fixtures' placement of the recording
+        demo = record_libero_demo(env, _scripted_actions(T))
+        assert "<mujoco" in demo["model_file"] and "wooden_cabinet" in demo["model_file"]
+        ref = replay_states(env, demo["states"])["pixels"]  # the recording's scene
+        ref_xml = replay_states(env, demo["states"], model_xml=demo["model_file"])["pixels"]  # same, from its XML
+        live = torch.from_numpy(demo["obs"]["agentview_rgb"][:, ::-1, ::-1].copy()).permute(0, 3, 1, 2)
+        path = write_libero_hdf5(tmp_path / "seed0.hdf5", [demo], **libero_task_metadata(SUITE, TASK))
+        bare = write_libero_hdf5(tmp_path / "bare.hdf5", [{k: v for k, v in demo.items() if k != "model_file"}],
+                                 **libero_task_metadata(SUITE, TASK))
+        got = read_libero_hdf5(path).load_demo("demo_0")
+        assert got["model_file"] == demo["model_file"] and "model_file" not in read_libero_hdf5(bare).load_demo("demo_0")
+
+        np.random.seed(1)  # another placement
+        env.reset()
+        control = replay_states(env, got["states"])["pixels"]
+        n_control = int((control != ref).sum())
+        assert n_control > 100 and (control.int() - ref.int()).abs().max() > 16, n_control  # fixtures moved
+        replayed = replay_states(env, got["states"], model_xml=got["model_file"])["pixels"]
+        assert torch.equal(replayed, ref_xml)  # bitwise, whatever seed the env was reset with
+        n_xml = int((replayed != ref).sum())
+        assert (replayed.int() - ref.int()).abs().max() <= 1 and n_xml < n_control / 20, (n_xml, n_control)
+        d_live = (replayed.int() - live.int()).abs()
+        d_ctrl = (control.int() - live.int()).abs()
+        assert (d_live > 16).float().mean() < (d_ctrl > 16).float().mean(), (d_live.float().mean(), d_ctrl.float().mean())
+        print(f"seed-1 replay vs the seed-0 recording scene: {n_control} of {ref.numel()} values differ without "
+              f"model_file, {n_xml} (by 1 grey level) with it, 0 vs the seed-0 XML replay; "
+              f"vs the live frames: mean |diff| {d_live.float().mean():.3f} with, "
+              f"{d_ctrl.float().mean():.3f} without")
+
+        # the source replays each demo in its own scene (and rebinds the tracker to the rebuilt model)
+        np.random.seed(1)
+        src = LiberoHDF5Source(path, replay=True, env=env)
+        ep = src.load(0)
+        assert torch.equal(ep.data["pixels"], ref_xml) and len(ep.track_frames) == T
+        np.random.seed(1)
+        src_bare = LiberoHDF5Source(bare, replay=True, env=env)
+        assert int((src_bare.load(0).data["pixels"] != ref).sum()) > 100
+        src.close()
+        src_bare.close()
+        libero_reset_from_xml(env, got["model_file"])  # a second XML reset of the same env works too
+        assert torch.equal(replay_states(env, got["states"])["pixels"], ref_xml)
+    finally:
+        env.close()
+
+
+@pytest.mark.slow
+@needs_h5py
 def test_libero_hdf5_whole_chain_trains_and_evaluates_with_the_task(tmp_path, one_thread):
     """What must be shown (3): a LIBERO HDF5 file written here -> state replay -> ground-truth tracks ->
     cached latents -> 5 training steps of the tiny preset with task conditioning -> one LIBERO evaluation

@@ -6,6 +6,12 @@ The layout (LIBERO's ``scripts/create_dataset.py``, read by ``libero.libero.util
     data/demo_<i>/actions     float [T, 7]   (OSC delta pose + gripper)
     data/demo_<i>/states      float [T, D]   (MuJoCo time, qpos, qvel: sim.get_state().flatten())
     data/demo_<i>/obs/agentview_rgb, obs/eye_in_hand_rgb   uint8 [T, H, W, 3]
+    data/demo_<i>             attrs: num_samples, model_file (the scene's MuJoCo XML, robosuite's ``model.xml``)
+
+``model_file`` matters for replay: LIBERO's fixtures (cabinets, stoves, ...) have no joints, so their
+poses, drawn at each reset from numpy's global RNG, are in the scene XML and not in ``states``; the
+replay rebuilds the scene from it (:func:`~jopat_rl.envs.libero.libero_reset_from_xml`), as robosuite's
+``playback_demonstrations_from_hdf5.py`` does, and the frames are then the demo's whatever the env's seed.
 
 Images are stored as robosuite renders them (OpenGL, bottom row first); :class:`LiberoHDF5Source`
 turns them into the env's upright convention (:func:`~jopat_rl.envs.libero.make_libero_env`,
@@ -102,7 +108,8 @@ class LiberoDemoFile:
         return str(lang).strip().strip('"')
 
     def load_demo(self, demo: str, obs_keys: Sequence[str] | None = None) -> dict:
-        """``{"actions", "states", "obs": {key: array}}`` of ``demo`` (all obs keys, or ``obs_keys``)."""
+        """``{"actions", "states", "obs": {key: array}}`` of ``demo`` (all obs keys, or ``obs_keys``), plus
+        ``"model_file"`` (the scene XML string) when the demo has that attribute."""
         h5py = _h5py()
         with h5py.File(self.path, "r") as f:
             if f"data/{demo}" not in f:
@@ -118,6 +125,9 @@ class LiberoDemoFile:
                 raise DataError(f"{self.path}: data/{demo}/obs/{missing[0]} is missing; obs has {sorted(obs)}")
             out = {"actions": np.asarray(g["actions"]), "states": np.asarray(g["states"]),
                    "obs": {k: np.asarray(obs[k]) for k in keys}}
+            if "model_file" in g.attrs:
+                xml = g.attrs["model_file"]
+                out["model_file"] = xml.decode() if isinstance(xml, bytes) else str(xml)
         T = out["actions"].shape[0]
         for name, arr in [("states", out["states"])] + [(f"obs/{k}", v) for k, v in out["obs"].items()]:
             if arr.shape[0] != T:
@@ -149,7 +159,8 @@ def read_libero_hdf5(path: str | os.PathLike) -> LiberoDemoFile:
 def write_libero_hdf5(path: str | os.PathLike, demos: Sequence[dict], *, problem_info: dict, env_args: dict,
                       bddl_file_content: str | None = None) -> Path:
     """Write ``demos`` (dicts as :meth:`LiberoDemoFile.load_demo` returns, ``obs`` images raw as robosuite
-    renders them) in LIBERO's layout; atomic (a temporary file renamed into place)."""
+    renders them; a ``"model_file"`` XML string goes to the demo's attribute, as in LIBERO's files) in
+    LIBERO's layout; atomic (a temporary file renamed into place)."""
     h5py = _h5py()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -167,6 +178,8 @@ def write_libero_hdf5(path: str | os.PathLike, demos: Sequence[dict], *, problem
                 d = g.create_group(f"demo_{i}")
                 T = len(demo["actions"])
                 d.attrs["num_samples"] = T
+                if demo.get("model_file") is not None:
+                    d.attrs["model_file"] = str(demo["model_file"])
                 total += T
                 d.create_dataset("actions", data=np.asarray(demo["actions"], np.float64))
                 d.create_dataset("states", data=np.asarray(demo["states"], np.float64))
@@ -189,11 +202,14 @@ def record_libero_demo(env, actions) -> dict:
     """Roll ``env`` (:func:`~jopat_rl.envs.libero.make_libero_env`, reset here: init state + settle) through
     ``actions`` ``[T, 7]``, recording what LIBERO's demo files hold, before each action: the flattened
     sim ``states``, the raw ``agentview_rgb`` / ``eye_in_hand_rgb`` renders (when the env renders that
-    camera) and the ``actions``. Used to write test files; LIBERO's own demos come from teleoperation."""
-    from jopat_rl.envs.libero import libero_control_env
+    camera) and the ``actions``, and the scene's ``model_file`` XML after the reset
+    (:func:`~jopat_rl.envs.libero.libero_model_xml`, what robosuite's ``DataCollectionWrapper`` stores).
+    Used to write test files; LIBERO's own demos come from teleoperation."""
+    from jopat_rl.envs.libero import libero_control_env, libero_model_xml
 
     env.reset()
     ctrl = libero_control_env(env)
+    model_file = libero_model_xml(env)
     obs = ctrl.env._get_observations()
     cams = {"agentview_rgb": "agentview_image", "eye_in_hand_rgb": "robot0_eye_in_hand_image"}
     states, images, rewards, dones = [], {k: [] for k, v in cams.items() if v in obs}, [], []
@@ -206,7 +222,8 @@ def record_libero_demo(env, actions) -> dict:
         rewards.append(float(r))
         dones.append(bool(ctrl.check_success()))
     return {"actions": actions, "states": np.stack(states), "rewards": np.asarray(rewards),
-            "dones": np.asarray(dones, np.uint8), "obs": {k: np.stack(v) for k, v in images.items()}}
+            "dones": np.asarray(dones, np.uint8), "obs": {k: np.stack(v) for k, v in images.items()},
+            "model_file": model_file}
 
 
 def libero_task_metadata(task_suite: str, task_id: int) -> dict:
@@ -253,7 +270,9 @@ class LiberoHDF5Source:
         size: ``(W, H)`` output size of the stored frames (``replay=False``; default: native).
         replay: re-render the recorded states in the LIBERO env instead of reading the stored frames:
             ``pixels`` at the env's ``image_size``, upright, and ``track_frames`` the simulator frames of
-            the exact ground-truth tracker (:meth:`default_tracker`).
+            the exact ground-truth tracker (:meth:`default_tracker`). A demo with a ``model_file`` is
+            replayed in its own scene (:func:`~jopat_rl.envs.libero.libero_reset_from_xml`, the tracker
+            rebuilt on it); without one, in the replay env's last reset's scene (fixtures may differ).
         image_size: the replay env's square frame size.
         task_suite, task_id: the replay env's task (default: found from ``env_args["bddl_file"]``).
         env: a LIBERO env (:func:`~jopat_rl.envs.libero.make_libero_env`) of the files' task to replay in,
@@ -329,6 +348,13 @@ class LiberoHDF5Source:
 
             if self._env_file != fi and self._own_env:
                 self.env(fi)
+                if self._gt is not None:
+                    self._gt.close()
+                    self._gt = None
+            if arrays.get("model_file") is not None:  # the demo's scene; the tracker binds to the rebuilt model
+                from jopat_rl.envs.libero import libero_reset_from_xml
+
+                libero_reset_from_xml(self._env, arrays["model_file"])
                 if self._gt is not None:
                     self._gt.close()
                     self._gt = None
