@@ -391,7 +391,8 @@ def _localize_model_xml(xml: str) -> str:
     assets = get_libero_path("assets")
     root = ET.fromstring(xml)
     changed = False
-    for elem in root.find("asset") or []:
+    asset = root.find("asset")
+    for elem in (list(asset) if asset is not None else []):
         path = elem.get("file")
         if not path or os.path.exists(path) or "assets" not in path.split("/"):
             continue
