@@ -2,6 +2,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
@@ -33,6 +34,7 @@ def test_one_task_per_suite(suite):
     try:
         if suite == "libero_spatial":
             check_env_specs(env)
+        np.random.seed(0)  # LIBERO places its joint-less fixtures from numpy's global RNG at each reset
         td = env.reset()
         assert td[PIXELS].shape == (3, 224, 224) and td[PIXELS].dtype == torch.uint8
         assert td[PIXELS_HISTORY].shape == (2, 3, 224, 224)
@@ -46,6 +48,7 @@ def test_one_task_per_suite(suite):
             raw = make_libero_env(suite, task_id=0, init_state_mode="fixed", init_state_id=0, frame_history=0,
                                   flip_image=False)
             try:
+                np.random.seed(0)  # the same fixture placement as the flipped env's reset (docs/envs.md)
                 raw_px = raw.reset()[PIXELS]
                 diff = (td[PIXELS].float() - raw_px.flip(-1, -2).float()).abs().mean()
                 assert diff < 2.0, diff
