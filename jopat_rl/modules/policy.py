@@ -47,6 +47,10 @@ class JOPATActor(TensorDictModuleBase):
         generator: optional ``torch.Generator`` for reproducible sampling, on the model's device.
         seed: instead of ``generator``: the actor makes its generator from ``seed`` on the model's
             device at its first call (CUDA sampling rejects a CPU generator).
+        noise_key: an optional entry of the input holding the DDIM start noise per modality
+            (``{"action": [*B, K, A], ...}``, :meth:`JOPATWorldModel.sample_shapes`); present, it replaces the draw
+            from ``generator``, so every row can carry its own noise stream (per-episode noise of the parallel
+            evaluator, :mod:`jopat_rl.evaluation.parallel`, independent of how rows are batched).
         fast: sample with the optimised path (``JOPATWorldModel.predict(..., fast=True)``).
         precision: ``"fp32"`` (default), or ``"bf16"`` / ``"auto"`` autocast of the network while
             sampling (:func:`jopat_rl.devices.sampling_autocast`); the DDIM update stays fp32.
@@ -64,6 +68,7 @@ class JOPATActor(TensorDictModuleBase):
         state_key=keys.STATE,
         task_key=keys.TASK_INDEX,
         action_chunk_key=keys.ACTION_CHUNK,
+        noise_key="sampling_noise",
         generator: torch.Generator | None = None,
         seed: int | None = None,
         fast: bool = False,
@@ -84,6 +89,7 @@ class JOPATActor(TensorDictModuleBase):
         self.last_output: TensorDictBase | None = None
         self.pixels_key, self.state_key, self.task_key = pixels_key, state_key, task_key
         self.action_chunk_key = action_chunk_key
+        self.noise_key = noise_key
         self.in_keys = [pixels_key]
         if cfg.state_dim > 0:
             self.in_keys.append(state_key)
@@ -120,8 +126,12 @@ class JOPATActor(TensorDictModuleBase):
             task = flat(require(tensordict, self.task_key)).reshape(-1)
         device = module_device(self.world_model)
         on_model = lambda x: None if x is None else x.to(device, non_blocking=True)  # noqa: E731
+        noise = tensordict.get(self.noise_key, None)
+        if noise is not None:
+            noise = {k: on_model(flat(v)) for k, v in noise.items()}
         out = self.world_model.predict(on_model(flat(pixels)), on_model(state), on_model(task),
-                                       generator=self._generator(device), fast=self.fast, precision=self.precision)
+                                       generator=None if noise is not None else self._generator(device),
+                                       fast=self.fast, precision=self.precision, noise=noise)
         back = tensordict.device if tensordict.device is not None else pixels.device
         unflat = lambda x: x.reshape(*batch_shape, *x.shape[1:]).to(back)  # noqa: E731
         tensordict.set(self.action_chunk_key, unflat(out["action"]))

@@ -227,18 +227,24 @@ class JOPATWorldModel(nn.Module):
         fixed_action: torch.Tensor | None = None,
         fast: bool = False,
         precision: str | None = None,
+        noise: dict[str, torch.Tensor] | None = None,
     ) -> dict[str, torch.Tensor]:
         """Sample in raw units: actions, tracks in pixels, latents, visibility logits.
 
         The inputs must be on the model's device (:class:`~jopat_rl.modules.JOPATActor` moves them).
         ``fast=True``: the optimised sampling path (see :meth:`sample`); the encoder runs once either way.
         ``precision``: ``"fp32"`` (default) or ``"bf16"`` autocast of the encoder and the network.
+        ``noise``: the DDIM start per modality (:meth:`sample_shapes`) instead of drawing it from ``generator``,
+        so each row can have its own noise stream (``jopat_rl.evaluation.parallel``: per-episode noise).
         """
         if fixed_action is not None:  # forward dynamics: NaN actions would give NaN tracks silently
             cfg = self.cfg
             check_shape("fixed_action", fixed_action, (cfg.action_horizon, cfg.action_dim))
             check_finite("fixed_action", fixed_action)
         if fast and precision not in (None, "fp32"):
+            if noise is not None:
+                raise ValueError("predict: noise= is not supported with fast=True and a reduced precision "
+                                 "(the graphed sampler draws its own noise); use precision='fp32'")
             from jopat_rl.modules.fast_sampling import fast_sampler
 
             amp = autocast_dtype_of(precision, pixels_history.device)
@@ -249,7 +255,7 @@ class JOPATWorldModel(nn.Module):
             cond = self.encode_observation(pixels_history, state, task_index)
         cond = cond.float() if cond.dtype in (torch.bfloat16, torch.float16) else cond
         fixed = None if fixed_action is None else {"action": self.action_norm.normalize(fixed_action)}
-        out = self.sample(cond, fixed=fixed, generator=generator, fast=fast, precision=precision)
+        out = self.sample(cond, fixed=fixed, noise=noise, generator=generator, fast=fast, precision=precision)
         out["action"] = self.action_norm.denormalize(out["action"])
         if "track" in out:
             out["track"] = self.denormalize_tracks(out["track"])
