@@ -1,6 +1,7 @@
 # Evaluate a checkpoint with jopat_rl.evaluation.evaluate and write the paper-style table.
 #   python -m recipes.evaluate.main checkpoint=runs/quickstart/finetune/model_ema.pt
-#   python -m recipes.evaluate.main --config-name=libero checkpoint=...     # 50 init states per task (GPU work)
+#   python -m recipes.evaluate.main --config-name=libero checkpoint=... eval.num_workers=15  # the LIBERO protocol
+# Every finished episode is appended to run_dir/episodes.jsonl; rerunning the same command resumes.
 run_dir: runs/evaluate
 device: auto                  # auto (CUDA when available, else CPU) | cpu | cuda | cuda:N; torchrun: cuda:LOCAL_RANK
 seed: 0
@@ -21,7 +22,8 @@ env:
 eval:
   seeds: [100, 101]
   episodes: 10                # per seed (libero: per task, walking the 50 init states)
-  num_envs: 1
+  num_envs: 1                 # in-process envs of the video path (eval.video=true)
+  num_workers: 1              # simulator worker processes (jopat_rl.evaluation.parallel); one core each
   baselines: true             # metaworld: scripted expert + random on the same seeds
   baseline_episodes: 10
   video: false

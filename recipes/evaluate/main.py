@@ -1,6 +1,13 @@
 """Evaluate a JOPAT checkpoint on Meta-World, LIBERO (50 init states per task) or SO-101 sim.
 
-    python -m recipes.evaluate.main checkpoint=runs/quickstart/finetune/model_ema.pt
+    python -m recipes.evaluate.main checkpoint=runs/quickstart/finetune/model_ema.pt eval.num_workers=2
+    python -m recipes.evaluate.main --config-name=libero checkpoint=... eval.num_workers=15
+
+The episodes run through the parallel evaluator (:func:`jopat_rl.evaluation.parallel.evaluate_parallel`):
+``eval.num_workers`` simulator processes, one batched policy call per step, every finished episode appended
+to ``run_dir/episodes.jsonl`` (a rerun of the same command resumes; a crashed simulator is a recorded
+fault). ``eval.video=true`` takes the in-process collector path (:func:`jopat_rl.evaluation.evaluate`), which
+can attach a video recorder to its envs.
 """
 
 from __future__ import annotations
@@ -11,7 +18,9 @@ from recipes.common import cli
 def run(cfg) -> dict:
     from omegaconf import OmegaConf
 
+    from jopat_rl.atomic import atomic_write_text
     from jopat_rl.evaluation import evaluate
+    from jopat_rl.evaluation.parallel import evaluate_parallel, libero_init_state, seed_episode
     from recipes.common import builders, stages
     from recipes.common.report import success_table, write_json
     from recipes.evaluate import utils
@@ -24,10 +33,16 @@ def run(cfg) -> dict:
     task_list = utils.tasks(cfg)
     policy = builders.make_policy(model, seed=cfg.seed)
     max_steps = cfg.env.get("max_steps") or 200
-    report = evaluate(policy, factory, episodes=cfg.eval.episodes, seeds=list(cfg.eval.seeds), tasks=task_list,
-                      num_envs=cfg.eval.num_envs, parallel=False, progress=True,
-                      frames_per_batch=int(max_steps),
-                      video_dir=run_dir / "videos" if cfg.eval.video else None)
+    if cfg.eval.video:
+        report = evaluate(policy, factory, episodes=cfg.eval.episodes, seeds=list(cfg.eval.seeds), tasks=task_list,
+                          num_envs=cfg.eval.num_envs, parallel=False, progress=True,
+                          frames_per_batch=int(max_steps), video_dir=run_dir / "videos")
+    else:
+        report = evaluate_parallel(policy, utils.episodes(cfg, task_list), factory,
+                                   num_workers=int(cfg.eval.num_workers),
+                                   begin_episode=libero_init_state if cfg.env.kind == "libero" else seed_episode,
+                                   results_path=run_dir / "episodes.jsonl", run_id=utils.run_identity(cfg),
+                                   progress=True)
     rows = {f"JOPAT {t}": r for t, r in report.results.items()}
     if cfg.env.kind == "metaworld" and cfg.eval.baselines:
         for t in task_list:
@@ -37,7 +52,7 @@ def run(cfg) -> dict:
     if cfg.env.kind == "libero":
         suites = {col: [t for t in task_list if t.startswith(s + ":")] for col, s in cfg.env.suites.items()}
         text += "\n## Paper Table 1 layout\n\n" + report.suite_table(suites, method="JOPAT") + "\n"
-    (run_dir / "success_table.md").write_text(text)
+    atomic_write_text(run_dir / "success_table.md", text)
     out = {"checkpoint": cfg.checkpoint, "results": {k: v.as_dict() for k, v in rows.items()},
            "config": OmegaConf.to_container(cfg, resolve=True)}
     write_json(run_dir / "metrics.json", out)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 from recipes.common import checks
 from recipes.common.recipe_config import Checker
@@ -32,6 +34,9 @@ def validate(cfg) -> None:
         c.add(f"eval.seeds: expected a non-empty list of integers, got {list(seeds)}")
     c.integer("eval.episodes", 1)
     c.integer("eval.num_envs", 1)
+    c.integer("eval.num_workers", 1)
+    if kind == "libero" and isinstance(c.get("eval.episodes"), int) and c.get("eval.episodes") > 50:
+        c.add(f"eval.episodes: LIBERO has 50 fixed init states per task, got {c.get('eval.episodes')}")
     if c.get("model.action_dim", None) is not None:
         c.integer("model.action_dim", 1)
     c.raise_if_any()
@@ -64,18 +69,85 @@ def make_model(cfg):
 def check_action_dim(factory, model, checkpoint):
     """Wrap an env factory so that an env whose actions are not ``model.cfg.action_dim``-d is refused
     (the env is the data an evaluation runs on)."""
-    from recipes.common.recipe_config import RecipeConfigError
+    return CheckedFactory(factory, int(model.cfg.action_dim), str(checkpoint))
 
-    def checked(**kwargs):
-        env = factory(**kwargs)
+
+# The factories are small picklable classes, not closures: the parallel evaluator builds the envs in its
+# worker processes (jopat_rl.evaluation.parallel), which receive the factory by pickling.
+@dataclass
+class CheckedFactory:
+    """``factory(**kwargs)``, refusing an env whose action size is not the checkpoint's ``action_dim``."""
+
+    factory: Callable
+    action_dim: int
+    checkpoint: str
+
+    def __call__(self, **kwargs):
+        from recipes.common.recipe_config import RecipeConfigError
+
+        env = self.factory(**kwargs)
         found = int(env.action_spec.shape[-1])
-        if found != model.cfg.action_dim:
+        if found != self.action_dim:
             env.close()
-            raise RecipeConfigError(f"model.action_dim: the checkpoint {checkpoint} has action_dim="
-                                    f"{model.cfg.action_dim}, but the env ({kwargs}) takes {found}-d actions")
+            raise RecipeConfigError(f"model.action_dim: the checkpoint {self.checkpoint} has action_dim="
+                                    f"{self.action_dim}, but the env ({kwargs}) takes {found}-d actions")
         return env
 
-    return checked
+
+@dataclass
+class MetaWorldFactory:
+    """Meta-World with the training frames' convention at the model's resolution (``builders.make_eval_env_factory``)."""
+
+    model_cfg: object
+    camera: str
+    max_steps: int
+
+    def __call__(self, task: str, seed: int | None = None):
+        from recipes.common import builders
+
+        return builders.make_eval_env_factory(self.model_cfg, self.camera, self.max_steps)(task=task, seed=seed)
+
+
+@dataclass
+class LiberoFactory:
+    """``"<suite>:<task_id>"`` -> ``make_libero_env`` at the model's resolution, the suite's step limit
+    (``max_steps=None``) and 10 settle steps; one multi-task model for every task of the suites: a
+    task-conditioned model gets this task's ``task_index`` from the env (its instruction's index in
+    ``model_cfg.task_names``). The init state walks the 50 fixed ones (``"cycle"``); the parallel evaluator
+    fixes it per episode (:func:`jopat_rl.evaluation.parallel.libero_init_state`)."""
+
+    model_cfg: object
+    max_steps: int | None = None
+
+    def __call__(self, task: str, seed: int | None = None):
+        from torchrl.envs import InitTracker
+
+        from jopat_rl.envs.libero import make_libero_env
+
+        suite, task_id = task.rsplit(":", 1)
+        env = make_libero_env(suite, int(task_id), image_size=self.model_cfg.image_size, max_steps=self.max_steps,
+                              config=self.model_cfg)
+        if "is_init" not in env.observation_spec.keys():
+            env.append_transform(InitTracker())
+        return env
+
+
+@dataclass
+class SO101Factory:
+    """SO-101 sim at the model's resolution with the two-frame history (and the task's ``task_index``)."""
+
+    model_cfg: object
+    max_steps: int
+
+    def __call__(self, task: str, seed: int | None = None):
+        from jopat_rl.envs.so101 import make_so101_env
+        from jopat_rl.transforms import task_transforms
+
+        env = make_so101_env(task, seed=seed, image_size=self.model_cfg.image_size, frame_history=2,
+                             max_steps=self.max_steps)
+        for t in task_transforms(self.model_cfg, task):  # a task-conditioned model: the task's task_index
+            env.append_transform(t)
+        return env
 
 
 def make_env_factory(cfg, model):
@@ -84,39 +156,40 @@ def make_env_factory(cfg, model):
 
 
 def _env_factory(cfg, model):
-    from torchrl.envs import InitTracker
-
-    from recipes.common import builders
-
     kind = cfg.env.kind
     if kind == "metaworld":
-        return builders.make_eval_env_factory(model.cfg, cfg.env.camera, cfg.env.max_steps)
+        return MetaWorldFactory(model.cfg, cfg.env.camera, cfg.env.max_steps)
     if kind == "libero":
-        from jopat_rl.envs.libero import make_libero_env
+        return LiberoFactory(model.cfg, cfg.env.get("max_steps"))  # null: the suite's limit
+    return SO101Factory(model.cfg, cfg.env.max_steps)
 
-        def libero(task, seed):
-            # one multi-task model for every task of the suites: a task-conditioned model gets this task's
-            # task_index from the env (its instruction's index in model.cfg.task_names)
-            suite, task_id = task.rsplit(":", 1)
-            env = make_libero_env(suite, int(task_id), image_size=model.cfg.image_size,
-                                  max_steps=cfg.env.get("max_steps"), config=model.cfg)  # null: the suite's limit
-            if "is_init" not in env.observation_spec.keys():
-                env.append_transform(InitTracker())
-            return env
 
-        return libero
-    from jopat_rl.envs.so101 import make_so101_env
+def episodes(cfg, task_list):
+    """The evaluation's :class:`~jopat_rl.evaluation.parallel.EpisodeSpec` list: LIBERO's protocol (each task's
+    first ``eval.episodes`` fixed init states, the first ``eval.seeds``, the suite step limits), else
+    ``eval.episodes`` per task and seed at ``env.max_steps``."""
+    from jopat_rl.evaluation.parallel import episode_specs, libero_episode_specs
 
-    def so101(task, seed):
-        from jopat_rl.transforms import task_transforms
+    if cfg.env.kind == "libero":
+        return libero_episode_specs(task_list, init_states=int(cfg.eval.episodes), seed=int(cfg.eval.seeds[0]),
+                                    max_steps=cfg.env.get("max_steps"))
+    return episode_specs(task_list, list(cfg.eval.seeds), int(cfg.eval.episodes), int(cfg.env.max_steps))
 
-        env = make_so101_env(task, seed=seed, image_size=model.cfg.image_size, frame_history=2,
-                             max_steps=cfg.env.max_steps)
-        for t in task_transforms(model.cfg, task):  # a task-conditioned model: the task's task_index
-            env.append_transform(t)
-        return env
 
-    return so101
+def run_identity(cfg) -> str:
+    """The identity of an evaluation in its episode log: the checkpoint's content hash and every setting that
+    changes an episode's outcome. A resumed run reuses only the episodes of the same identity."""
+    import hashlib
+    import json
+
+    from omegaconf import OmegaConf
+
+    from jopat_rl.hashing import sha256_file
+
+    settings = {"checkpoint": sha256_file(cfg.checkpoint), "use_ema": bool(cfg.use_ema),
+                "env": OmegaConf.to_container(cfg.env, resolve=True),
+                "model": OmegaConf.to_container(cfg.get("model") or {}, resolve=True)}
+    return hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def tasks(cfg) -> list[str]:

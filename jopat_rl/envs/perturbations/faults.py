@@ -27,8 +27,10 @@ class SimFaultState:
 class SimFault(Perturbation):
     """Break the simulation on purpose (to test fault handling): at step ``at_step`` of the
     episodes in ``episodes`` (reset counts, 0-based; ``None`` = every episode) either raise
-    :class:`InjectedSimFault` (``kind="raise"``) or write NaN into ``qpos`` (``kind="nan"``;
-    MuJoCo then warns ``mjWARN_BADQPOS`` and resets the state)."""
+    :class:`InjectedSimFault` (``kind="raise"``), write NaN into ``qpos`` (``kind="nan"``;
+    MuJoCo then warns ``mjWARN_BADQPOS`` and resets the state), or kill the process with ``SIGSEGV``
+    (``kind="segfault"``: a simulator crash no in-process guard survives, for the parallel evaluator's
+    worker restart, :mod:`jopat_rl.evaluation.parallel`)."""
 
     name: str = "fault"
     kind: str = "raise"
@@ -36,8 +38,8 @@ class SimFault(Perturbation):
     episodes: tuple[int, ...] | None = None
 
     def __post_init__(self):
-        if self.kind not in ("raise", "nan"):
-            raise ValueError(f"kind must be 'raise' or 'nan', got {self.kind!r}")
+        if self.kind not in ("raise", "nan", "segfault"):
+            raise ValueError(f"kind must be 'raise', 'nan' or 'segfault', got {self.kind!r}")
 
     def start(self, env) -> SimFaultState:
         return SimFaultState()
@@ -50,6 +52,11 @@ class SimFault(Perturbation):
         state.step += 1
         if state.step != self.at_step or (self.episodes is not None and state.episode not in self.episodes):
             return
+        if self.kind == "segfault":
+            import os
+            import signal
+
+            os.kill(os.getpid(), signal.SIGSEGV)
         if self.kind == "raise":
             raise InjectedSimFault(f"injected simulator fault at step {state.step} of episode {state.episode}")
         _mw(env).data.qpos[:] = np.nan
