@@ -173,8 +173,8 @@ def test_libero_protocol_through_the_parallel_evaluator_writes_table1(tmp_path, 
     from recipes.evaluate import utils
 
     names = (libero_instruction("libero_spatial", 0), libero_instruction("libero_spatial", 1))
-    cfg = JOPATConfig.tiny(depth=1, image_size=32, action_dim=7, state_dim=8, num_inference_steps=2,
-                           task_conditioning="embedding", task_names=names, track_grid=(4, 4))
+    cfg = JOPATConfig.tiny(depth=1, image_size=32, action_dim=7, state_dim=9, num_inference_steps=2,
+                           task_conditioning="embedding", task_names=names)
     ckpt = tmp_path / "model_ema.pt"
     JOPATWorldModel(cfg).save(ckpt)
     env = utils.LiberoFactory(cfg, None)(task="libero_spatial:0", seed=0)
@@ -194,3 +194,12 @@ def test_libero_protocol_through_the_parallel_evaluator_writes_table1(tmp_path, 
     recs = [json.loads(line) for line in (tmp_path / "run" / "episodes.jsonl").read_text().splitlines()]
     assert sorted(r["episode"] for r in recs) == [0, 1] and {r["task"] for r in recs} == {"libero_spatial:0"}
     assert all(r["success"] or r["length"] == 220 for r in recs)  # a failure runs the suite's full limit
+
+
+def test_episode_log_examples():
+    import doctest
+
+    from jopat_rl.evaluation import episode_log
+
+    res = doctest.testmod(episode_log)
+    assert res.attempted > 0 and res.failed == 0

@@ -5,6 +5,12 @@
 (``trajs_per_batch``), optionally over ``num_envs`` parallel envs, for every seed in
 ``seeds``, and returns an :class:`EvalReport`.
 
+It runs in this process (``ParallelEnv`` workers step in lockstep and one crash ends the batch), which suits
+small evaluations, the in-training ones and videos. Benchmark-scale runs (LIBERO's 2,000 episodes) go through
+:func:`jopat_rl.evaluation.parallel.evaluate_parallel`: restartable worker processes, a batched policy,
+a resumable per-episode log. The two share the fault wrapper and the report types; an episode's definition
+differs (here: consecutive episodes of one env per seed; there: one independently seeded episode per spec).
+
 Example (state-only Meta-World with the scripted expert, about 2 s):
     >>> import os; os.environ.setdefault("MUJOCO_GL", "egl")
     'egl'

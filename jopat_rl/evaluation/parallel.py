@@ -461,7 +461,8 @@ def _run(slots, todo, runner, step_timeout, records, log, bar) -> None:
     def finish(slot: _Slot, fault: str | None = None):
         rec = {"key": slot.spec.key, "task": slot.spec.task, "seed": slot.spec.seed, "episode": slot.spec.episode,
                "success": bool(slot.success) and fault is None, "length": slot.steps, "reward": slot.reward,
-               "fault": fault, "seconds": round(time.perf_counter() - slot.started, 3), "worker": slot.worker.index}
+               "fault": fault, "seconds": round(time.perf_counter() - slot.started, 3), "worker": slot.worker.index,
+               "finished_at": round(time.time(), 3)}
         records[rec["key"]] = rec
         if log is not None:
             log.append(rec)
