@@ -78,6 +78,13 @@ def test_jopat_policy_batched_parallel_equals_serial_with_per_episode_noise(tmp_
         assert (runs["parallel"][k]["length"], runs["parallel"][k]["success"]) == (rec["length"], rec["success"])
         assert runs["parallel"][k]["reward"] == pytest.approx(rec["reward"], rel=1e-5), k
     assert len({round(r["reward"], 4) for r in runs["serial"].values()}) == len(specs)
+    policy.actor.noise_key = None  # the control: one generator shared by all episodes, drawn in batch order
+    for name, workers, batched in (("shared-serial", 1, False), ("shared-parallel", 2, True)):
+        evaluate_parallel(policy, specs, factory, num_workers=workers, batched=batched,
+                          results_path=tmp_path / f"{name}.jsonl", **FAST)
+        runs[name] = _records(tmp_path / f"{name}.jsonl")
+    assert any(runs["shared-parallel"][k]["reward"] != pytest.approx(r["reward"], rel=1e-5)
+               for k, r in runs["shared-serial"].items())
 
 
 _KILL_SCRIPT = """

@@ -285,6 +285,33 @@ class _Slot:
     reward: float = 0.0
     generator: torch.Generator | None = None
     started: float = 0.0
+    last_task: str | None = None
+
+
+class _Queue:
+    """The episodes still to run, per task, handed out with task locality: a worker stays on the task whose
+    env it has built while that task has episodes left, else takes the task with the most episodes left per
+    worker already on it. Building a LIBERO env costs 6-10 s; 40 tasks x 15 workers taking episodes in plain
+    order would build every task in every worker. (Order changes no result: an episode depends on its spec.)"""
+
+    def __init__(self, specs):
+        self.tasks: dict = {}
+        for s in specs:
+            self.tasks.setdefault(s.task, deque()).append(s)
+
+    def __len__(self) -> int:
+        return sum(len(q) for q in self.tasks.values())
+
+    def pop(self, last_task, busy_tasks: Sequence) -> EpisodeSpec:
+        if self.tasks.get(last_task):
+            task = last_task
+        else:
+            task = max((t for t, q in self.tasks.items() if q),
+                       key=lambda t: len(self.tasks[t]) / (1 + list(busy_tasks).count(t)))
+        spec = self.tasks[task].popleft()
+        if not self.tasks[task]:
+            del self.tasks[task]
+        return spec
 
 
 class _PolicyRunner:
@@ -436,7 +463,7 @@ def evaluate_parallel(
         raise ValueError(f"num_workers must be >= 1, got {num_workers}")
     log = EpisodeLog(results_path, run=run_id) if results_path is not None else None
     done = {k: r for k, r in (log.finished() if log else {}).items() if k in set(keys)}
-    todo = deque(s for s in specs if s.key not in done)
+    todo = _Queue(s for s in specs if s.key not in done)
     runner = _PolicyRunner(policy, batched)
     records = dict(done)
     bar = _progress_bar(len(specs), len(done), progress)
@@ -467,12 +494,15 @@ def _run(slots, todo, runner, step_timeout, records, log, bar) -> None:
         if log is not None:
             log.append(rec)
         _update_bar(bar, records, 1)
-        slot.spec = None
 
     def assign(slot: _Slot) -> bool:
+        last = slot.spec.task if slot.spec is not None else slot.last_task
+        slot.spec = None
         if not todo:
             return False
-        slot.spec, slot.steps, slot.success, slot.reward = todo.popleft(), 0, False, 0.0
+        busy = [s.spec.task for s in slots if s.spec is not None]
+        slot.spec, slot.steps, slot.success, slot.reward = todo.pop(last, busy), 0, False, 0.0
+        slot.last_task = slot.spec.task
         slot.obs, slot.started = None, time.perf_counter()
         runner.start_episode(slot)
         return True

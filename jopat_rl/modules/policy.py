@@ -126,7 +126,7 @@ class JOPATActor(TensorDictModuleBase):
             task = flat(require(tensordict, self.task_key)).reshape(-1)
         device = module_device(self.world_model)
         on_model = lambda x: None if x is None else x.to(device, non_blocking=True)  # noqa: E731
-        noise = tensordict.get(self.noise_key, None)
+        noise = tensordict.get(self.noise_key, None) if self.noise_key is not None else None
         if noise is not None:
             noise = {k: on_model(flat(v)) for k, v in noise.items()}
         out = self.world_model.predict(on_model(flat(pixels)), on_model(state), on_model(task),
