@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import hashlib
 import multiprocessing as mp
+import multiprocessing.connection
 import time
 import traceback
 from collections import deque
@@ -238,25 +239,10 @@ class _Worker:
         except (BrokenPipeError, EOFError, OSError):
             return False
 
-    def recv(self, timeout: float | None):
-        """The reply, or ``("crash", reason)`` if the process died or did not answer within ``timeout``."""
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            try:
-                if self.conn.poll(0.5):
-                    return self.conn.recv()
-            except (EOFError, OSError):
-                pass
-            if not self.proc.is_alive():
-                try:  # the reply may have arrived just before it died
-                    if self.conn.poll(0):
-                        return self.conn.recv()
-                except (EOFError, OSError):
-                    pass
-                self.proc.join(1)
-                return ("crash", f"worker process died (exit code {self.proc.exitcode})")
-            if deadline is not None and time.monotonic() > deadline:
-                return ("crash", f"worker did not answer within {timeout} s")
+    def death(self):
+        """The ``("crash", reason)`` reply of a worker whose pipe closed or whose process died."""
+        self.proc.join(5)
+        return ("crash", f"worker process died (exit code {self.proc.exitcode})")
 
     def restart(self):
         self.close(force=True)
@@ -485,6 +471,10 @@ def evaluate_parallel(
 
 
 def _run(slots, todo, runner, step_timeout, records, log, bar) -> None:
+    """The event loop: send each ready slot its next command (one batched policy call for all the slots
+    that are ready together), then serve whichever replies arrive first. No slot waits for another: a LIBERO
+    reset (the init state plus 10 settle steps, seconds) in one worker does not stall the others' steps."""
+
     def finish(slot: _Slot, fault: str | None = None):
         rec = {"key": slot.spec.key, "task": slot.spec.task, "seed": slot.spec.seed, "episode": slot.spec.episode,
                "success": bool(slot.success) and fault is None, "length": slot.steps, "reward": slot.reward,
@@ -507,40 +497,75 @@ def _run(slots, todo, runner, step_timeout, records, log, bar) -> None:
         runner.start_episode(slot)
         return True
 
+    inflight: dict = {}  # slot index -> (command, time sent)
+
+    def dispatch(ready: list[_Slot]):
+        stepping = [s for s in ready if s.obs is not None]
+        actions = dict(zip(map(id, stepping), runner.actions(stepping)))
+        for s in ready:
+            msg = ("step", actions[id(s)]) if s.obs is not None else ("reset", s.spec)
+            if s.worker.send(msg):
+                inflight[s.worker.index] = (msg[0], time.monotonic())
+            else:  # its worker is gone: the episode is a fault, a fresh worker takes the next one
+                handle(s, msg[0], ("crash", "worker pipe closed"))
+                if s.spec is not None:
+                    dispatch([s])
+
+    def handle(s: _Slot, cmd: str, reply) -> None:
+        kind = reply[0]
+        if kind == "build_error":
+            raise RuntimeError(f"env_factory failed for task {s.spec.task!r}, seed {s.spec.seed} in a worker:\n"
+                               f"{reply[1]}")
+        if kind in ("crash", "fault"):
+            finish(s, reply[1])
+            if kind == "crash":
+                s.worker.restart()
+            assign(s)
+            return
+        _, obs, info = reply
+        s.obs = obs
+        if cmd == "step":
+            s.steps += 1
+            s.success |= info["success"]
+            s.reward += info["reward"]
+            if info.get("fault"):
+                finish(s, info["fault"])
+                assign(s)
+            elif info["done"] or s.steps >= s.spec.max_steps:
+                finish(s)
+                assign(s)
+
     for s in slots:
         assign(s)
-    while any(s.spec is not None for s in slots):
-        active = [s for s in slots if s.spec is not None]
-        stepping = [s for s in active if s.obs is not None]
-        actions = runner.actions(stepping)
-        sent = []
-        for s in active:
-            msg = ("step", actions[stepping.index(s)]) if s.obs is not None else ("reset", s.spec)
-            sent.append((s, msg[0], s.worker.send(msg)))
-        for s, cmd, ok in sent:
-            reply = s.worker.recv(step_timeout) if ok else ("crash", "worker pipe closed")
-            kind = reply[0]
-            if kind == "build_error":
-                raise RuntimeError(f"env_factory failed for task {s.spec.task!r}, seed {s.spec.seed} in a worker:\n"
-                                   f"{reply[1]}")
-            if kind in ("crash", "fault"):
-                finish(s, reply[1])
-                if kind == "crash":
-                    s.worker.restart()
-                assign(s)
+    dispatch([s for s in slots if s.spec is not None])
+    by_index = {s.worker.index: s for s in slots}
+    while inflight:
+        conns = {by_index[i].worker.conn: by_index[i] for i in inflight}
+        ready = mp.connection.wait(list(conns), timeout=0.5)
+        served = []
+        for conn in ready:
+            s = conns[conn]
+            cmd, _ = inflight.pop(s.worker.index)
+            try:
+                reply = conn.recv()
+            except (EOFError, OSError):
+                reply = s.worker.death()
+            handle(s, cmd, reply)
+            served.append(s)
+        now = time.monotonic()
+        for i, (cmd, sent) in list(inflight.items()):
+            s = by_index[i]
+            if s in served:
                 continue
-            _, obs, info = reply
-            s.obs = obs
-            if cmd == "step":
-                s.steps += 1
-                s.success |= info["success"]
-                s.reward += info["reward"]
-                if info.get("fault"):
-                    finish(s, info["fault"])
-                    assign(s)
-                elif info["done"] or s.steps >= s.spec.max_steps:
-                    finish(s)
-                    assign(s)
+            if not s.worker.proc.is_alive() and not s.worker.conn.poll(0):
+                inflight.pop(i)
+                handle(s, cmd, s.worker.death())
+                served.append(s)
+            elif step_timeout is not None and now - sent > step_timeout:
+                inflight.pop(i)
+                handle(s, cmd, ("crash", f"worker did not answer a {cmd} within {step_timeout} s"))
+                served.append(s)
+        dispatch([s for s in served if s.spec is not None and s.worker.index not in inflight])
 
 
 def report_from_records(specs: Sequence[EpisodeSpec], records: Mapping[str, dict]) -> EvalReport:
