@@ -13,14 +13,17 @@ returns the policy's inputs. A worker that dies (segfault, ``os._exit``, OOM kil
 goes on. A step that raises or goes unstable inside a worker is caught there by
 :class:`~jopat_rl.envs.fault_guard.FaultGuard` and recorded the same way.
 
-The policy lives in the main process, on its own device, and runs once per step for all workers:
+The policy lives in the main process, on its own device. The main loop serves replies as they arrive
+(``multiprocessing.connection.wait``) and sends the slots that are ready together their next command after
+ONE policy call for all of them, so no env waits for another (a LIBERO reset takes seconds; a lockstep
+batch would stall every worker on it):
 
 * a chunk policy (``make_jopat_policy``'s receding-horizon wrapper, or a bare ``JOPATActor``) keeps one
-  action queue per env slot. Each step only the slots whose queue is empty are replanned, in ONE batched
+  action queue per env slot. Only the ready slots whose queue is empty are replanned, in one batched
   model call; the others pop their next queued action. So each env replans every ``replan_interval``
   (``cfg.executed_prefix``, 8) of its own steps, whatever the other envs do: never in lockstep.
-* any other TensorDict policy (the scripted experts; a mapping ``task -> policy``) is called on all slots
-  of its task at once, every step.
+* any other TensorDict policy (the scripted experts; a mapping ``task -> policy``) is called on the ready
+  slots of each task at once.
 
 The sampling noise of a JOPAT actor comes from one generator per episode, seeded by the episode's identity
 (:meth:`EpisodeSpec.noise_seed`) and passed to the actor as the ``"sampling_noise"`` entry, and each
