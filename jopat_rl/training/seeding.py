@@ -39,7 +39,7 @@ def seed_everything(seed: int) -> None:
 
 def _plain_python(state: tuple) -> dict:
     version, words, gauss_next = state
-    return {"version": int(version), "words": torch.tensor(words, dtype=torch.int64), "gauss_next": gauss_next}
+    return {"version": int(version), "words": torch.tensor(words, dtype=torch.int64, device="cpu")  # host state, saved as data, "gauss_next": gauss_next}
 
 
 def _plain_numpy(state: tuple) -> dict:
