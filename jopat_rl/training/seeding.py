@@ -39,7 +39,9 @@ def seed_everything(seed: int) -> None:
 
 def _plain_python(state: tuple) -> dict:
     version, words, gauss_next = state
-    return {"version": int(version), "words": torch.tensor(words, dtype=torch.int64, device="cpu")  # host state, saved as data, "gauss_next": gauss_next}
+    # a host-side state saved as data: an explicit CPU device, whatever the default device is
+    words = torch.tensor(words, dtype=torch.int64, device="cpu")
+    return {"version": int(version), "words": words, "gauss_next": gauss_next}
 
 
 def _plain_numpy(state: tuple) -> dict:
