@@ -103,6 +103,21 @@ def test_view_count_mismatch_is_refused(two_view, one_thread):
         env.reset()
 
 
+def test_evaluate_recipe_factory_serves_a_two_view_model(two_view, one_thread):
+    """``recipes/evaluate``'s Meta-World factory with ``env.camera=[corner, gripperPOV]``: the views of the
+    env it builds are those of the direct env, and one camera for a 2-view model is refused."""
+    from recipes.evaluate.utils import MetaWorldFactory, _camera
+
+    cfg, _ = two_view
+    env = MetaWorldFactory(cfg, _camera(list(CAMS)), 20)(task="reach-v3", seed=0)
+    ref = make_metaworld_env("reach-v3", seed=0, image_size=cfg.image_size, cameras=CAMS, config=cfg)
+    assert torch.equal(env.reset()["pixels_history"], ref.reset()["pixels_history"])
+    with pytest.raises(ValueError, match=r"num_views=2 .*cameras are \['corner'\]"):
+        MetaWorldFactory(cfg, "corner", 20)(task="reach-v3", seed=0).reset()
+    for e in (env, ref):
+        e.close()
+
+
 # -- LIBERO ---------------------------------------------------------------------------------------
 def _libero():  # LIBERO is an optional extra: skipped when absent
     return pytest.importorskip("libero.libero")

@@ -241,12 +241,14 @@ def make_model(model_cfg: JOPATConfig, init_from: str | os.PathLike | None = Non
     return model.to(device)
 
 
-def make_eval_env_factory(model_cfg: JOPATConfig, camera: str, max_steps: int, pixels: bool = True,
+def make_eval_env_factory(model_cfg: JOPATConfig, camera: str | Sequence[str], max_steps: int, pixels: bool = True,
                           layout_seed: int | None = None):
     """``factory(task=..., seed=...)`` for :func:`~jopat_rl.evaluation.evaluate`: ``MetaWorldEnv`` with its
     defaults (the training frames' camera convention) at the model's resolution, with the policy transforms
     (and, for a task-conditioned model, the task's ``task_index``). With ``layout_seed`` the factory is
-    called as ``factory(task=..., layout=i)``: layout ``i`` of ``MT1(task, seed=layout_seed)``."""
+    called as ``factory(task=..., layout=i)``: layout ``i`` of ``MT1(task, seed=layout_seed)``. ``camera`` may list
+    one camera per model view (``model_cfg.num_views``, e.g. ``["corner", "gripperPOV"]``); a count that differs
+    from the model's views is refused by the policy transforms' view check before any episode."""
     from torchrl.envs import TransformedEnv
 
     from jopat_rl.envs.metaworld import MetaWorldEnv
@@ -256,7 +258,8 @@ def make_eval_env_factory(model_cfg: JOPATConfig, camera: str, max_steps: int, p
         seed = layout_seed if seed is None else seed
         if not pixels:
             return MetaWorldEnv(task, seed=seed, max_steps=max_steps, pixels=False, layout=layout)
-        env = MetaWorldEnv(task, seed=seed, camera=camera, image_size=model_cfg.image_size, max_steps=max_steps,
+        cameras = [camera] if isinstance(camera, str) else list(camera)
+        env = MetaWorldEnv(task, seed=seed, cameras=cameras, image_size=model_cfg.image_size, max_steps=max_steps,
                            layout=layout)
         return TransformedEnv(env, make_policy_transforms(model_cfg, task=task))
 

@@ -15,7 +15,7 @@ model:
 env:
   kind: metaworld             # metaworld | libero | so101
   tasks: [button-press-topdown-v3]
-  camera: corner              # metaworld
+  camera: corner              # metaworld: a camera, or one per model view (num_views=2: [corner, gripperPOV])
   max_steps: 150
   suites: {}                  # libero: {Spatial: libero_spatial, ...} -> Table 1 row
 

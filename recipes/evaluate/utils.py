@@ -28,7 +28,12 @@ def validate(cfg) -> None:
         c.metaworld_tasks("env.tasks", allow_empty=False)
         from jopat_rl.envs.metaworld import METAWORLD_CAMERAS
 
-        c.choice("env.camera", METAWORLD_CAMERAS)
+        cams = c.get("env.camera")
+        cams = [cams] if isinstance(cams, str) else list(cams or [])
+        bad = [x for x in cams if x not in METAWORLD_CAMERAS]
+        if bad or not cams:
+            c.add(f"env.camera: expected one of {list(METAWORLD_CAMERAS)} or a list of them (one per model view, "
+                  f"e.g. [corner, gripperPOV] for num_views=2), got {cams!r}")
     if kind in ("metaworld", "so101"):
         c.integer("env.max_steps", 1)
     if kind == "libero":
@@ -103,12 +108,17 @@ class CheckedFactory:
         return env
 
 
+def _camera(camera):
+    """``env.camera`` as the factory takes it: a name, or a plain list of names (several views)."""
+    return camera if isinstance(camera, str) else [str(c) for c in camera]
+
+
 @dataclass
 class MetaWorldFactory:
     """Meta-World with the training frames' convention at the model's resolution (``builders.make_eval_env_factory``)."""
 
     model_cfg: object
-    camera: str
+    camera: str | list  # one camera, or one per model view (view 0 is the tracked one)
     max_steps: int
 
     def __call__(self, task: str, seed: int | None = None):
@@ -167,7 +177,7 @@ def make_env_factory(cfg, model):
 def _env_factory(cfg, model):
     kind = cfg.env.kind
     if kind == "metaworld":
-        return MetaWorldFactory(model.cfg, cfg.env.camera, cfg.env.max_steps)
+        return MetaWorldFactory(model.cfg, _camera(cfg.env.camera), cfg.env.max_steps)
     if kind == "libero":
         return LiberoFactory(model.cfg, cfg.env.get("max_steps"))  # null: the suite's limit
     return SO101Factory(model.cfg, cfg.env.max_steps)
