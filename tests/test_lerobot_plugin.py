@@ -272,13 +272,14 @@ def test_save_pretrained_round_trip(dataset, tmp_path):
         JopatPolicy.from_pretrained(tmp_path / "p")
 
 
-# lerobot-eval stops at the first episode end: the SO-101 sim reports info["succeed"], LeRobot reads "is_success"
+# lerobot-eval with --env.type=so101 stops at the first episode end: the SO-101 sim reports info["succeed"], LeRobot
+# reads "is_success"; --env.type=jopat_so101 (the plugin's config: the sim with is_success) runs to the end
 EVAL_CLI_FAILURE = "KeyError: 'is_success'"
 
 
 TRAIN_FLAGS = ["--policy.type=jopat", "--policy.discover_packages_path=jopat_rl.lerobot", "--policy.push_to_hub=false",
                "--steps=2", "--wandb.enable=false", "--eval_freq=0"]
-EVAL_FLAGS = ["--env.discover_packages_path=jopat_rl.lerobot", "--env.type=so101", "--env.image_obs=true",
+EVAL_FLAGS = ["--env.discover_packages_path=jopat_rl.lerobot", "--env.type=jopat_so101", "--env.image_obs=true",
               "--eval.n_episodes=2"]
 
 
@@ -331,14 +332,16 @@ def test_lerobot_train_two_steps(trained):
 
 @pytest.mark.slow
 def test_lerobot_eval_on_the_so101_sim(trained, tmp_path):
-    """The CLI parses (--env.type=so101 through the plugin) and runs until the env's info breaks it; LeRobot's
-    ``eval_policy`` then runs 2 episodes on the same env with ``is_success`` supplied (docs/lerobot.md)."""
+    """``lerobot-eval`` (the CLI, --env.type=jopat_so101 through the plugin) scores 2 episodes; LeRobot's
+    ``eval_policy`` Python API runs 2 more on the same env (docs/lerobot.md)."""
     ckpt, _ = trained
-    args = [sys.executable, "-m", "lerobot.scripts.lerobot_eval", f"--policy.path={ckpt}", "--policy.device=cpu",
-            *EVAL_FLAGS, "--env.episode_length=8", "--eval.batch_size=1", f"--output_dir={tmp_path / 'cli'}"]
-    res = subprocess.run(args, cwd=ROOT, env=_offline_env(), capture_output=True, text=True, timeout=900)
-    if res.returncode != 0:  # the known failure, and nothing else (if it starts passing, the docs need updating)
-        assert EVAL_CLI_FAILURE in res.stderr and "lerobot_eval.py" in res.stderr, res.stderr[-4000:]
+    out = tmp_path / "cli"
+    _run(["lerobot.scripts.lerobot_eval", f"--policy.path={ckpt}", "--policy.device=cpu", *EVAL_FLAGS,
+          "--env.episode_length=8", "--eval.batch_size=1", f"--output_dir={out}"], cwd=ROOT)
+    cli = json.loads((out / "eval_info.json").read_text())
+    assert cli["overall"]["n_episodes"] == 2, cli["overall"]
+    (task,) = cli["per_task"]
+    assert task["task_group"] == "jopat_so101" and len(task["metrics"]["successes"]) == 2, task
     _plugin()
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.envs.factory import make_env_pre_post_processors
