@@ -10,9 +10,7 @@ import mmap
 import sys
 
 import pytest
-import torch
 
-from benchmarks.bench_memory import long_run
 from jopat_rl.training.memory import MemoryTrace, malloc_trim, read_memory, reset_peak
 
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/status")
@@ -61,17 +59,40 @@ def test_malloc_trim_returns_freed_heap_that_glibc_kept():
     assert released > 100, f"malloc_trim gave back only {released:.1f} MiB of ~160 MiB freed"
 
 
+# Run in a fresh interpreter: in the middle of the test suite the heap holds whatever earlier tests left
+# (arenas, caches of other modules), and their late frees and lazy allocations showed up as a slope here.
+_LONG_RUN = """
+import json, sys, torch
+from pathlib import Path
+from benchmarks.bench_memory import long_run
+torch.set_num_threads(1)
+tmp = Path(sys.argv[1])
+trace, counters = long_run(400, tmp, batch_size=4, collect_every=10, capacity=200, record_every=20,
+                           ckpt_every=100, progress=False)
+print(json.dumps({"growth": trace.growth(warmup_steps=150, window_steps=60), "counters": counters,
+                  "rows": trace.rows, "checkpoints": len(list((tmp / "train" / "checkpoints").iterdir()))}))
+"""
+
+
 @linux_only
 def test_collection_plus_training_run_keeps_its_heap_flat(tmp_path):
-    torch.set_num_threads(1)
-    trace, counters = long_run(400, tmp_path, batch_size=4, collect_every=10, capacity=200, record_every=20,
-                               ckpt_every=100, progress=False)
+    import json
+    import os
+    import subprocess
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    res = subprocess.run([sys.executable, "-c", _LONG_RUN, str(tmp_path)], cwd=root, env=env, capture_output=True,
+                         text=True, timeout=1200)
+    assert res.returncode == 0, res.stderr[-4000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    counters, g = out["counters"], out["growth"]
     # the 200-window buffer is full after ~10 episodes (100 steps); 30 more episodes overwrite it
     assert counters["windows_written"] > 3 * 200 and counters["buffer_windows"] == 200
-    assert len(list((tmp_path / "train" / "checkpoints").iterdir())) >= 1
-    g = trace.growth(warmup_steps=150, window_steps=60)
+    assert out["checkpoints"] >= 1
     # A 1 MiB-per-step leak gives ~250 MiB here; what remains is allocator noise and the
     # trainer's loss history (a few hundred bytes per step).
-    assert g["peak_growth_mb"] < 25, (g, trace.rows)
-    assert g["anon_slope_mb_per_1k"] < 40, (g, trace.rows)
+    assert g["peak_growth_mb"] < 25, (g, out["rows"])
+    assert g["anon_slope_mb_per_1k"] < 40, (g, out["rows"])
     assert read_memory()["rss_mb"] > 0
