@@ -210,3 +210,28 @@ def test_episode_log_examples():
 
     res = doctest.testmod(episode_log)
     assert res.attempted > 0 and res.failed == 0
+
+
+def test_run_identity_is_the_evaluated_weights_for_a_file_or_a_model_directory(tmp_path):
+    """The episode log's run id comes from the loaded weights, so a ``save_pretrained`` directory (which a
+    file hash cannot read) and the same weights as a ``save`` file share it, and other weights do not."""
+    from omegaconf import OmegaConf
+
+    from jopat_rl import JOPATConfig
+    from jopat_rl.modules import JOPATWorldModel
+    from recipes.evaluate.utils import run_identity
+
+    model = JOPATWorldModel(JOPATConfig.tiny(depth=1))
+    model.save_pretrained(tmp_path / "model_ema")
+    model.save(tmp_path / "model_ema.pt")
+    cfg = OmegaConf.load("recipes/evaluate/config.yaml")
+    ids = {}
+    for name in ("model_ema", "model_ema.pt"):
+        cfg.checkpoint = str(tmp_path / name)
+        ids[name] = run_identity(cfg, JOPATWorldModel.load(tmp_path / name))
+    assert ids["model_ema"] == ids["model_ema.pt"]
+    with torch.no_grad():
+        model.action_head.bias.add_(1.0)
+    assert run_identity(cfg, model) != ids["model_ema.pt"]
+    cfg.env.max_steps = 77  # a setting that changes the episodes
+    assert run_identity(cfg, JOPATWorldModel.load(tmp_path / "model_ema.pt")) != ids["model_ema.pt"]

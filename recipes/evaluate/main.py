@@ -32,8 +32,8 @@ def run(cfg) -> dict:
     factory = utils.make_env_factory(cfg, model)
     task_list = utils.tasks(cfg)
     policy = builders.make_policy(model, seed=cfg.seed)
-    max_steps = cfg.env.get("max_steps") or 200
     if cfg.eval.video:
+        max_steps = cfg.env.get("max_steps") or 200
         report = evaluate(policy, factory, episodes=cfg.eval.episodes, seeds=list(cfg.eval.seeds), tasks=task_list,
                           num_envs=cfg.eval.num_envs, parallel=False, progress=True,
                           frames_per_batch=int(max_steps), video_dir=run_dir / "videos")
@@ -41,7 +41,7 @@ def run(cfg) -> dict:
         report = evaluate_parallel(policy, utils.episodes(cfg, task_list), factory,
                                    num_workers=int(cfg.eval.num_workers),
                                    begin_episode=libero_init_state if cfg.env.kind == "libero" else seed_episode,
-                                   results_path=run_dir / "episodes.jsonl", run_id=utils.run_identity(cfg),
+                                   results_path=run_dir / "episodes.jsonl", run_id=utils.run_identity(cfg, model),
                                    progress=True)
     rows = {f"JOPAT {t}": r for t, r in report.results.items()}
     if cfg.env.kind == "metaworld" and cfg.eval.baselines:

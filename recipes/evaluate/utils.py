@@ -10,18 +10,10 @@ from recipes.common import checks
 from recipes.common.recipe_config import Checker
 
 
-def _file_or_dir(cfg, key: str) -> str:
-    """A save_pretrained directory is checked as a folder, anything else as a file."""
-    from omegaconf import OmegaConf
-
-    v = OmegaConf.select(cfg, key, default=None, throw_on_missing=False)
-    return "dir" if v and Path(str(v)).expanduser().is_dir() else "file"
-
-
 def validate(cfg) -> None:
     c = Checker(cfg, "recipes/evaluate/config.yaml")
     checks.check_common(c)
-    c.path("checkpoint", _file_or_dir(cfg, "checkpoint"),
+    c.path("checkpoint", "file_or_dir",
            " (model_ema/ or model_ema.pt from a pretrain/finetune run, or checkpoints/ckpt_*.pt)")
     kind = c.choice("env.kind", ("metaworld", "libero", "so101"))
     if kind == "metaworld":
@@ -139,16 +131,11 @@ class LiberoFactory:
     max_steps: int | None = None
 
     def __call__(self, task: str, seed: int | None = None):
-        from torchrl.envs import InitTracker
-
         from jopat_rl.envs.libero import make_libero_env
 
         suite, task_id = task.rsplit(":", 1)
-        env = make_libero_env(suite, int(task_id), image_size=self.model_cfg.image_size, max_steps=self.max_steps,
-                              config=self.model_cfg)
-        if "is_init" not in env.observation_spec.keys():
-            env.append_transform(InitTracker())
-        return env
+        return make_libero_env(suite, int(task_id), image_size=self.model_cfg.image_size, max_steps=self.max_steps,
+                               config=self.model_cfg)  # its transforms hold InitTracker
 
 
 @dataclass
@@ -195,17 +182,18 @@ def episodes(cfg, task_list):
     return episode_specs(task_list, list(cfg.eval.seeds), int(cfg.eval.episodes), int(cfg.env.max_steps))
 
 
-def run_identity(cfg) -> str:
-    """The identity of an evaluation in its episode log: the checkpoint's content hash and every setting that
+def run_identity(cfg, model) -> str:
+    """The identity of an evaluation in its episode log: the hash of the weights being evaluated (``model`` as
+    loaded: a checkpoint file or a ``save_pretrained`` directory, EMA or not), its config, and every setting that
     changes an episode's outcome. A resumed run reuses only the episodes of the same identity."""
     import hashlib
     import json
 
     from omegaconf import OmegaConf
 
-    from jopat_rl.hashing import sha256_file
+    from jopat_rl.hashing import module_sha256
 
-    settings = {"checkpoint": sha256_file(cfg.checkpoint), "use_ema": bool(cfg.use_ema),
+    settings = {"weights": module_sha256(model), "config": model.cfg.to_dict(), "use_ema": bool(cfg.use_ema),
                 "env": OmegaConf.to_container(cfg.env, resolve=True),
                 "model": OmegaConf.to_container(cfg.get("model") or {}, resolve=True)}
     return hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()[:16]
