@@ -88,16 +88,20 @@ class Checker:
         return v
 
     def path(self, key: str, kind: str = "file", hint: str = "", required: bool = True):
+        """``key`` as a ``Path``; ``kind``: ``"file"``, ``"dir"`` or ``"file_or_dir"`` (a checkpoint file or a
+        ``save_pretrained`` directory)."""
         v = self.get(key) if required else self.get(key, None)
         if v in (None, ""):
             if required and v == "":
-                self.problems.append(f"{key}: is empty; expected a {kind} path{hint}")
+                self.problems.append(f"{key}: is empty; expected a {kind.replace('_', ' ')} path{hint}")
             return None
         p = Path(str(v)).expanduser()
         if kind == "file" and not p.is_file():
             self.problems.append(f"{key}: {str(v)!r} does not exist or is not a file{hint}")
         elif kind == "dir" and not p.is_dir():
             self.problems.append(f"{key}: {str(v)!r} does not exist or is not a directory{hint}")
+        elif kind == "file_or_dir" and not (p.is_file() or p.is_dir()):  # a checkpoint file or a model directory
+            self.problems.append(f"{key}: {str(v)!r} does not exist or is not a file or a directory{hint}")
         return p
 
     def device(self, key: str = "device"):

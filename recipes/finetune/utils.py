@@ -9,14 +9,6 @@ from recipes.common import checks, stages
 from recipes.common.recipe_config import Checker
 
 
-def _file_or_dir(cfg, key: str) -> str:
-    """A save_pretrained directory is checked as a folder, anything else as a file."""
-    from omegaconf import OmegaConf
-
-    v = OmegaConf.select(cfg, key, default=None, throw_on_missing=False)
-    return "dir" if v and Path(str(v)).expanduser().is_dir() else "file"
-
-
 def validate(cfg) -> None:
     c = Checker(cfg, "recipes/finetune/config.yaml")
     checks.check_common(c)
@@ -27,7 +19,7 @@ def validate(cfg) -> None:
     if frac is not None and frac < 1.0 and not c.get("data.video_tasks", []):
         c.add("finetune.demo_fraction < 1 mixes in action-free video: set data.video_tasks and data.videos_per_task")
     if c.get("init_from", None) is not None:
-        c.path("init_from", _file_or_dir(cfg, "init_from"),
+        c.path("init_from", "file_or_dir",
                " (a checkpoint from recipes/pretrain: run_dir/model_ema/, run_dir/model_ema.pt or checkpoints/ckpt_*.pt)")
     from jopat_rl.training.checkpoint import REINIT_GROUPS
 
