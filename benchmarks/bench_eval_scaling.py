@@ -47,10 +47,10 @@ def _setups(size: int, mw_steps: int, lb_steps: int) -> dict:
 
 
 def run_one(policy, factory, begin, task, steps, episodes, workers, batched, preload):
-    from jopat_rl.evaluation.parallel import EpisodeSpec, evaluate_parallel
+    from jopat_rl.evaluation.parallel import episode_specs, evaluate_parallel
 
     log = f"/tmp/bench_eval_scaling_{os.getpid()}_{time.time_ns()}.jsonl"
-    specs = [EpisodeSpec(task, 0, i, steps) for i in range(episodes)]
+    specs = episode_specs([task], [0], episodes, steps)
     t0 = time.perf_counter()
     evaluate_parallel(policy, specs, factory, num_workers=workers, batched=batched, begin_episode=begin,
                       results_path=log, progress=False, preload=preload)

@@ -347,10 +347,7 @@ class LiberoHDF5Source:
             from jopat_rl.envs.libero import replay_states
 
             if self._env_file != fi and self._own_env:
-                self.env(fi)
-                if self._gt is not None:
-                    self._gt.close()
-                    self._gt = None
+                self.env(fi)  # a new env: env() closes the old one and its tracker
             if arrays.get("model_file") is not None:  # the demo's scene; the tracker binds to the rebuilt model
                 from jopat_rl.envs.libero import libero_reset_from_xml
 

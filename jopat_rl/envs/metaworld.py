@@ -153,8 +153,8 @@ class MetaWorldEnv(EnvBase):
         self.height, self.width = image_hw(image_size)
         self.use_pixels = pixels
         self.terminate_on_success = terminate_on_success
-        self.rotate_180 = camera.startswith("corner") if rotate_180 is None else bool(rotate_180)
         self._rotations = tuple(c.startswith("corner") if rotate_180 is None else bool(rotate_180) for c in cameras)
+        self.rotate_180 = self._rotations[0]  # the tracked camera's
         self.use_sim_state = sim_state
         self.fast_render = fast_render
         try:

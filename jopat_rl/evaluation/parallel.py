@@ -446,12 +446,13 @@ def evaluate_parallel(
     """
     specs = list(specs)
     keys = [s.key for s in specs]
-    if len(set(keys)) != len(keys):
+    wanted = set(keys)
+    if len(wanted) != len(keys):
         raise ValueError("specs: episode keys (task|seed|episode) must be unique")
     if num_workers < 1:
         raise ValueError(f"num_workers must be >= 1, got {num_workers}")
     log = EpisodeLog(results_path, run=run_id) if results_path is not None else None
-    done = {k: r for k, r in (log.finished() if log else {}).items() if k in set(keys)}
+    done = {k: r for k, r in (log.finished() if log else {}).items() if k in wanted}
     todo = _Queue(s for s in specs if s.key not in done)
     runner = _PolicyRunner(policy, batched)
     records = dict(done)

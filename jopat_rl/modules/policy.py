@@ -125,7 +125,8 @@ class JOPATActor(TensorDictModuleBase):
             state = flat(require(tensordict, self.state_key))
             check_finite(str(self.state_key), state)
         if cfg.task_conditioning != "none":
-            task = flat(require(tensordict, self.task_key)).reshape(-1)
+            task = flat(require(tensordict, self.task_key, " (a task-conditioned model: build the env with "
+                                        "make_policy_transforms(cfg, task=...))")).reshape(-1)
         device = module_device(self.world_model)
         on_model = lambda x: None if x is None else x.to(device, non_blocking=True)  # noqa: E731
         noise = tensordict.get(self.noise_key, None) if self.noise_key is not None else None

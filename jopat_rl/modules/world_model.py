@@ -129,7 +129,6 @@ class JOPATWorldModel(nn.Module):
             if state is None:
                 raise KeyError(f"key 'state' is missing: this model has state_dim={self.cfg.state_dim}")
             check_shape("state", state, (self.cfg.state_dim,))
-        if state is not None and self.cfg.state_dim > 0:
             state = self.state_norm.normalize(state.float())
         return self.obs_encoder(pixels_history, state, task_index)
 

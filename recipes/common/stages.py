@@ -119,9 +119,9 @@ def cfg_model(cfg, data=None, **extra):
 
 
 def data_task_names(data) -> list[str] | None:
-    """The task strings ``data``'s ``task_index`` entries index (``info["task_names"]`` or ``data.task_names``,
-    in index order), or ``None`` when the data does not say."""
-    names = getattr(data, "task_names", None) or (getattr(data, "info", None) or {}).get("task_names")
+    """The task strings ``data``'s ``task_index`` entries index (``info["task_names"]``, in index order), or
+    ``None`` when the data does not say."""
+    names = (getattr(data, "info", None) or {}).get("task_names")
     return None if names is None else [str(n) for n in names]
 
 
