@@ -128,15 +128,16 @@ class ViewCheck(Transform):
         if cams is None or len(cams) != found:
             cams = f"{found} camera(s) (" + (f"no {self.views_key!r} key" if spec is None
                                              else f"{self.views_key!r} {list(spec.shape)}") + ")"
-        check_num_views(self.num_views, cams)
+        check_num_views(self.num_views, cams, found=found)
         return observation_spec
 
 
-def check_num_views(num_views, cameras) -> None:
+def check_num_views(num_views, cameras, found: int | None = None) -> None:
     """Refuse, with an error naming both, a model with ``num_views`` (an int or a ``JOPATConfig``) in an env
-    with ``cameras`` (their names, or a description); ``V`` cameras serve a ``num_views = V`` model only."""
+    with ``cameras`` (their names, or a description of ``found`` cameras); ``V`` cameras serve a
+    ``num_views = V`` model only."""
     v = _num_views(num_views) if not isinstance(num_views, int) else int(num_views)
-    found = len(cameras) if not isinstance(cameras, str) else int(cameras.split(" ", 1)[0])
+    found = len(cameras) if found is None else int(found)
     if found == v:
         return
     layout = "[T, 3, H, W]" if v == 1 else f"[T, {v}, 3, H, W]"
