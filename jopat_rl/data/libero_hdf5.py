@@ -229,13 +229,11 @@ def record_libero_demo(env, actions) -> dict:
 def libero_task_metadata(task_suite: str, task_id: int) -> dict:
     """``problem_info``, ``env_args`` and ``bddl_file_content`` of a suite task, as LIBERO's demo files hold
     them (for :func:`write_libero_hdf5`)."""
-    from libero.libero import get_libero_path
     from libero.libero.envs import bddl_utils
 
-    from jopat_rl.envs.libero import _suite
+    from jopat_rl.envs.libero import libero_bddl_path
 
-    task = _suite(task_suite).get_task(task_id)
-    bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
+    bddl = libero_bddl_path(task_suite, task_id)
     info = bddl_utils.get_problem_info(bddl)
     env_args = {"type": 1, "env_name": info["problem_name"], "problem_name": info["problem_name"],
                 "bddl_file": bddl, "env_kwargs": {"controller": "OSC_POSE", "control_freq": int(LIBERO_FPS)}}

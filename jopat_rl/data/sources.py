@@ -178,6 +178,8 @@ class LeRobotSource:
             if missing:
                 raise DataError(f"{repo_id}: {f}: columns {missing} are declared in meta/info.json but missing "
                                 f"from this data file; it has {sorted(columns)}")
+        # one pass over the episode metadata (``meta.episodes[e]`` reads a whole row each time)
+        self._episode_tasks = [_first_task(t) for t in meta.episodes["tasks"]]
         self._ids = self._select(tasks, demos_per_task)
 
     # --- metadata (no decoding) ------------------------------------------------------------------
@@ -207,8 +209,7 @@ class LeRobotSource:
 
     def episode_task(self, episode_id: int) -> str:
         """The task string of an episode (its first, as LeRobot allows several)."""
-        tasks = self.dataset.meta.episodes[int(episode_id)]["tasks"]
-        return str(tasks[0] if isinstance(tasks, (list, tuple)) or hasattr(tasks, "__array__") else tasks)
+        return self._episode_tasks[int(episode_id)]
 
     def task_index_map(self, task_names: Sequence[str]) -> dict[int, int]:
         """``{episode_id: index of its task in task_names}`` for the selected episodes; a task missing
@@ -319,6 +320,11 @@ class LeRobotSource:
         from jopat_rl.tracks.lucas_kanade import LucasKanadeTracker
 
         return LucasKanadeTracker()
+
+
+def _first_task(tasks) -> str:
+    """An episode's ``tasks`` entry (a list of strings, or one string) -> its first task string."""
+    return str(tasks[0] if isinstance(tasks, (list, tuple)) or hasattr(tasks, "__array__") else tasks)
 
 
 class EpisodeListSource:

@@ -56,7 +56,7 @@ from torchrl.envs import Compose, EnvBase, InitTracker, LiberoEnv, RenameTransfo
 from jopat_rl.keys import PIXELS, STATE, VIEWS
 
 __all__ = ["make_libero_env", "LIBERO_MAX_STEPS", "LIBERO_SUITES", "libero_init_states", "libero_instruction",
-           "libero_task_name", "libero_bddl_language", "libero_control_env", "libero_camera", "libero_tracker",
+           "libero_task_name", "libero_bddl_path", "libero_bddl_language", "libero_control_env", "libero_camera", "libero_tracker",
            "replay_states", "libero_reset_from_xml", "libero_model_xml", "RENDERED_CAMERAS_DEFAULT"]
 
 
@@ -96,18 +96,23 @@ def libero_instruction(task_suite: str, task_id: int) -> str:
     return str(_suite(task_suite).get_task(task_id).language)
 
 
+def libero_bddl_path(task_suite: str, task_id: int) -> str:
+    """The path of the task's BDDL file in the installed LIBERO (``bddl_files/<problem folder>/<file>``)."""
+    from libero.libero import get_libero_path
+
+    task = _suite(task_suite).get_task(task_id)
+    return os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
+
+
 def libero_bddl_language(task_suite: str, task_id: int) -> str | None:
     """The ``(:language ...)`` of the task's BDDL file, which LIBERO's demo files store as
     ``problem_info["language_instruction"]``. It can differ from ``task.language`` (derived from the file
     name): libero_spatial task 0 says "pick the akita black bowl ..." in its BDDL and "pick up the black
     bowl ..." as ``task.language``."""
-    from libero.libero import get_libero_path
     from libero.libero.envs import bddl_utils
 
-    task = _suite(task_suite).get_task(task_id)
-    bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
     try:
-        return str(bddl_utils.get_problem_info(bddl)["language_instruction"])
+        return str(bddl_utils.get_problem_info(libero_bddl_path(task_suite, task_id))["language_instruction"])
     except (OSError, KeyError):
         return None
 

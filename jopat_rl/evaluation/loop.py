@@ -181,16 +181,7 @@ def evaluate(
                 print(f"[evaluate] {task} seed={seed}: {sum(f[:episodes])}/{episodes} successes"
                       + (f", {len(faults)} faults so far" if faults else ""))
         name = task if task is not None else "env"
-        results[name] = TaskResult(
-            task=name,
-            episodes=len(flags),
-            successes=int(sum(flags)),
-            mean_length=float(sum(lengths) / len(lengths)),
-            lengths=lengths,
-            success_flags=flags,
-            seconds=time.perf_counter() - t0,
-            faults=faults,
-        )
+        results[name] = TaskResult.from_episodes(name, flags, lengths, time.perf_counter() - t0, faults)
     return EvalReport(results)
 
 

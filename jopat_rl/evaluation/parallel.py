@@ -582,12 +582,10 @@ def report_from_records(specs: Sequence[EpisodeSpec], records: Mapping[str, dict
         by_task.setdefault(s.task if s.task is not None else "env", []).append(records[s.key])
     results = {}
     for task, recs in by_task.items():
-        lengths = [int(r["length"]) for r in recs]
-        flags = [bool(r["success"]) for r in recs]
-        results[task] = TaskResult(
-            task=task, episodes=len(recs), successes=sum(flags), mean_length=sum(lengths) / len(lengths),
-            lengths=lengths, success_flags=flags, seconds=float(sum(r.get("seconds", 0.0) for r in recs)),
-            faults=[f"episode {r['episode']} (seed {r['seed']}): {r['fault']}" for r in recs if r.get("fault")])
+        results[task] = TaskResult.from_episodes(
+            task, [r["success"] for r in recs], [r["length"] for r in recs],
+            sum(float(r.get("seconds", 0.0)) for r in recs),
+            [f"episode {r['episode']} (seed {r['seed']}): {r['fault']}" for r in recs if r.get("fault")])
     return EvalReport(results)
 
 

@@ -53,6 +53,16 @@ class TaskResult:
     seconds: float = 0.0
     faults: list[str] = field(default_factory=list)  # one "episode i: reason" per faulted episode
 
+    @classmethod
+    def from_episodes(cls, task: str, success_flags, lengths, seconds: float = 0.0, faults=()) -> "TaskResult":
+        """The result of per-episode ``success_flags`` and ``lengths`` (same order), with the counts derived."""
+        flags, lens = [bool(f) for f in success_flags], [int(n) for n in lengths]
+        if len(flags) != len(lens):
+            raise ValueError(f"{task}: {len(flags)} success flags but {len(lens)} episode lengths")
+        return cls(task=task, episodes=len(flags), successes=sum(flags),
+                   mean_length=sum(lens) / len(lens) if lens else float("nan"), lengths=lens,
+                   success_flags=flags, seconds=float(seconds), faults=list(faults))
+
     @property
     def num_faults(self) -> int:
         return len(self.faults)
