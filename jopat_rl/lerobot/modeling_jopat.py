@@ -52,8 +52,10 @@ from tensordict import TensorDict
 from torch import Tensor
 
 from jopat_rl import keys as K
+from jopat_rl.config import JOPATConfig
 from jopat_rl.lerobot.configuration_jopat import JopatConfig
 from jopat_rl.modules.world_model import FROZEN_PREFIX, JOPATWorldModel
+from jopat_rl.tracks.grid import query_grid
 
 __all__ = ["JopatPolicy", "lerobot_batch_to_jopat"]
 
@@ -87,12 +89,14 @@ def _task_index(batch: dict, task_names, n: int, device) -> Tensor:
     return torch.tensor([list(task_names).index(t) for t in tasks], device=device)
 
 
-def lerobot_batch_to_jopat(batch: dict, config: JopatConfig, tracker, queries: Tensor) -> TensorDict:
+def lerobot_batch_to_jopat(batch: dict, config: JopatConfig, tracker, queries: Tensor,
+                           jopat_cfg: JOPATConfig | None = None) -> TensorDict:
     """A LeRobot training batch (``delta_timestamps`` of ``config``) -> the JOPAT batch that
-    :class:`~jopat_rl.objectives.JOPATLoss` reads (see the module docstring)."""
+    :class:`~jopat_rl.objectives.JOPATLoss` reads (see the module docstring). ``jopat_cfg`` is
+    ``config.jopat_config()``, passed by a caller that has it already (the policy, every step)."""
     from jopat_rl.data.windows import WindowSpec, compute_window_tracks
 
-    cfg = config.jopat_config()
+    cfg = jopat_cfg if jopat_cfg is not None else config.jopat_config()
     cams = config.cameras
     n = len(config.observation_delta_indices)
     t0 = cfg.obs_history - 1  # the clip index of o_t
@@ -169,6 +173,8 @@ class JopatPolicy(PreTrainedPolicy):
         if dataset_stats is not None:
             self._set_stats(dataset_stats)
         self._tracker = None
+        s, g = self.jopat_cfg.image_size, self.jopat_cfg.track_grid[0]
+        self._queries = query_grid(s, s, g)  # the track targets' query points, the same every batch
         self.reset()
 
     def _set_stats(self, stats: dict) -> None:
@@ -198,10 +204,8 @@ class JopatPolicy(PreTrainedPolicy):
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         """The JOPAT loss (sum of the weighted ``loss_*`` terms) of a LeRobot batch, and its terms."""
         from jopat_rl.objectives.jopat_loss import JOPATLoss
-        from jopat_rl.tracks.grid import query_grid
 
-        s, g = self.jopat_cfg.image_size, self.jopat_cfg.track_grid[0]
-        td = lerobot_batch_to_jopat(batch, self.config, self.tracker, query_grid(s, s, g))
+        td = lerobot_batch_to_jopat(batch, self.config, self.tracker, self._queries, self.jopat_cfg)
         terms = JOPATLoss(self.model)(td)  # a light shell over self.model: not a registered submodule
         loss = sum(v for k, v in terms.items() if k.startswith("loss_"))
         return loss, {k: float(v.detach()) for k, v in terms.items()}
