@@ -83,7 +83,7 @@ from jopat_rl.tracks.base import tracker_cache_key
 from jopat_rl.tracks.grid import query_grid
 
 __all__ = ["TrackCache", "extract_tracks", "merge_caches", "parse_shard", "main", "CacheKeyMismatchError", "make_tracker",
-           "track_cache_key", "source_fingerprint", "key_digest", "CACHE_KEY_FILE"]
+           "track_cache_key", "recipe_source_name", "source_fingerprint", "key_digest", "CACHE_KEY_FILE"]
 
 CACHE_KEY_FILE = "cache_key.json"
 KEY_VERSION = 2  # bump when the entry layout or the meaning of a key field changes
@@ -172,13 +172,30 @@ def track_cache_key(source, tracker, spec: WindowSpec, grid_size: int, margin: i
         "grid_size": int(grid_size), "margin": margin, "window": dataclasses.asdict(spec)}))
 
 
-def recipe_cache_dir(work_dir, kind: str, name: str, source, tracker, spec: WindowSpec, grid_size: int) -> Path:
+def recipe_source_name(kind: str, ident: str) -> str:
+    """The ``<name>`` of a recipe's track-cache folder: a LeRobot ``repo_id`` with ``/`` as ``_``, or a
+    video folder's own name. The recipes and the track-cache command's ``--work-dir`` both use it.
+
+    >>> recipe_source_name("lerobot", "lerobot/svla_so101_pickplace"), recipe_source_name("video_folder", "/d/clips")
+    ('lerobot_svla_so101_pickplace', 'clips')
+    """
+    if kind == "lerobot":
+        return str(ident).replace("/", "_")
+    if kind == "video_folder":
+        return Path(ident).name
+    raise ValueError(f"recipe track caches exist for lerobot and video_folder sources, not kind={kind!r}")
+
+
+def recipe_cache_dir(work_dir, kind: str, name: str, source, tracker, spec: WindowSpec, grid_size: int,
+                     key: dict | None = None) -> Path:
     """The track-cache folder the recipes read for ``source``: ``work_dir/tracks/<kind>_<name>_<size>px_g<grid>_<digest
     of the content key>``. ``tracker=None`` is the source's default tracker. The track-cache command's
-    ``--work-dir`` writes there too, so tracks extracted ahead of time (sharded) are the ones a recipe finds."""
+    ``--work-dir`` writes there too, so tracks extracted ahead of time (sharded) are the ones a recipe finds.
+    ``key`` is ``track_cache_key(source, tracker, spec, grid_size)`` when the caller has computed it already
+    (it fingerprints the source's content: worth doing once)."""
     tracker = tracker if tracker is not None else source.default_tracker()
     size = _size(source)
-    key = track_cache_key(source, tracker, spec, grid_size)
+    key = key if key is not None else track_cache_key(source, tracker, spec, grid_size)
     px = f"{size[0]}px" if size else "native"
     return Path(work_dir) / "tracks" / f"{kind}_{name}_{px}_g{int(grid_size)}_{key_digest(key)}"
 
@@ -332,7 +349,8 @@ class TrackCache:
 
 def extract_tracks(source, cache_root: str | os.PathLike, tracker=None, *, spec: WindowSpec,
                    grid_size: int = 25, margin: int | None = None, shard: str | tuple[int, int] | None = None,
-                   progress: bool = True, delay_s: float = 0.0, on_mismatch: str = "rebuild") -> dict:
+                   progress: bool = True, delay_s: float = 0.0, on_mismatch: str = "rebuild",
+                   key: dict | None = None) -> dict:
     """Compute and cache tracks for every episode of ``source`` in this shard; resume-safe.
 
     ``spec`` is the model's windows (:meth:`~jopat_rl.data.windows.WindowSpec.from_config`): its track
@@ -342,6 +360,7 @@ def extract_tracks(source, cache_root: str | os.PathLike, tracker=None, *, spec:
     ``{"computed", "cached", "skipped", "shard", "rebuilt"}``. ``delay_s`` sleeps after each episode
     (throttling). A cache at ``cache_root`` written for another key (:func:`track_cache_key`: source
     content, camera, tracker, grid, window spec) is rebuilt or, with ``on_mismatch="error"``, refused.
+    ``key`` is that key when the caller has computed it already (:func:`recipe_cache_dir` needs it too).
     """
     from tqdm.auto import tqdm
 
@@ -349,7 +368,9 @@ def extract_tracks(source, cache_root: str | os.PathLike, tracker=None, *, spec:
     cache = TrackCache(cache_root)
     cache.clean_stale()
     tracker = tracker if tracker is not None else source.default_tracker()
-    rebuilt = cache.ensure_key(track_cache_key(source, tracker, spec, grid_size, margin), on_mismatch)
+    if key is None:
+        key = track_cache_key(source, tracker, spec, grid_size, margin)
+    rebuilt = cache.ensure_key(key, on_mismatch)
     ids = [e for e in source.episode_ids() if e % n == i]
     todo = [e for e in ids if not cache.is_done(e)]
     stats = {"computed": 0, "cached": len(ids) - len(todo), "skipped": 0, "shard": f"{i}/{n}", "rebuilt": rebuilt}
@@ -435,9 +456,9 @@ def _source_name(spec: str) -> tuple[str, str]:
     """``(kind, name)`` of a ``--source`` as the recipes name its cache folder (:func:`recipe_cache_dir`)."""
     kind, _, rest = spec.partition(":")
     if kind == "lerobot":
-        return kind, rest.partition("@")[0].replace("/", "_")
+        return kind, recipe_source_name(kind, rest.partition("@")[0])
     if kind == "video_folder":
-        return kind, Path(rest).name
+        return kind, recipe_source_name(kind, rest)
     raise ValueError(f"--work-dir: the recipes read track caches of lerobot:... and video_folder:... sources, "
                      f"not {spec!r}; give --cache instead")
 
@@ -527,14 +548,16 @@ def main(argv=None) -> dict:
     preset = _cli_config(a.preset, a.track_horizon)
     spec = WindowSpec.from_config(preset)
     grid = a.grid_size or preset.track_grid[0]
-    cache = a.cache
+    cache, key = a.cache, None
     if a.work_dir is not None:
         if a.size is None:
             p.error("--work-dir needs --size, the model's image_size (the recipes resize the frames to it)")
-        cache = recipe_cache_dir(a.work_dir, *_source_name(a.source), src, tracker, spec, grid)
+        tracker = tracker if tracker is not None else src.default_tracker()
+        key = track_cache_key(src, tracker, spec, grid)
+        cache = recipe_cache_dir(a.work_dir, *_source_name(a.source), src, tracker, spec, grid, key=key)
         print(f"track cache: {cache}", flush=True)
     stats = extract_tracks(src, cache, tracker, spec=spec, grid_size=grid, shard=a.shard,
-                           progress=not a.no_progress, delay_s=a.delay_s, on_mismatch=a.on_mismatch)
+                           progress=not a.no_progress, delay_s=a.delay_s, on_mismatch=a.on_mismatch, key=key)
     print(json.dumps(stats))
     return stats
 

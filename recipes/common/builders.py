@@ -406,7 +406,7 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
     The track cache's folder names the tracked camera, so another camera never reuses its tracks."""
     from jopat_rl.data.buffers import FrameStore, samples_from_source, window_buffer
     from jopat_rl.data.sources import LeRobotSource, VideoFolderSource
-    from jopat_rl.data.track_cache import TrackCache, extract_tracks
+    from jopat_rl.data.track_cache import TrackCache, extract_tracks, recipe_source_name
     from jopat_rl.data.windows import WindowSpec
     from recipes.common.recipe_config import RecipeConfigError
 
@@ -421,12 +421,12 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
             raise RecipeConfigError(f"model.num_views={model_cfg.num_views}: data.kind=video_folder has one camera; "
                                     "pass +model.num_views=1")
         src, action_free = VideoFolderSource(d["folder"], size=size, fps=d.get("fps")), True
-        name = Path(d["folder"]).name
+        name = recipe_source_name(kind, d["folder"])
     else:
         src = LeRobotSource(d["repo_id"], d["root"], camera_key=d.get("camera_key"), size=size,
                             action_key=d.get("action_key", "action"), state_key=d.get("state_key"),
                             tasks=d.get("tasks"), demos_per_task=d.get("demos_per_task"))
-        name = str(d["repo_id"]).replace("/", "_")
+        name = recipe_source_name(kind, d["repo_id"])
         action_dim = _check_lerobot_model(src, d, model_cfg, action_dim)
         # Every window of multi-task data carries its task_index: in model.task_names when the model names
         # them, else in the dataset's own task order, which info["task_names"] reports so that the stage
@@ -440,13 +440,15 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
                 raise RecipeConfigError(str(err)) from err
     # tracks are keyed by content (dataset root + fingerprint, camera(s), tracker + parameters, grid, size,
     # window spec): another key gets its own folder, and extract_tracks re-checks the key stored inside
-    from jopat_rl.data.track_cache import make_tracker, recipe_cache_dir
+    from jopat_rl.data.track_cache import make_tracker, recipe_cache_dir, track_cache_key
 
     tracker = make_tracker(d.get("tracker"), checkpoint=d.get("tracker_checkpoint"),
                            repo_dir=d.get("tracker_repo_dir"), device=d.get("tracker_device") or "cpu")
     tracker = tracker if tracker is not None else src.default_tracker()
-    cache = recipe_cache_dir(work_dir, kind, name, src, tracker, spec, model_cfg.track_grid[0])
-    extract_tracks(src, cache, tracker, spec=spec, grid_size=model_cfg.track_grid[0], progress=progress)
+    grid = model_cfg.track_grid[0]
+    key = track_cache_key(src, tracker, spec, grid)
+    cache = recipe_cache_dir(work_dir, kind, name, src, tracker, spec, grid, key=key)
+    extract_tracks(src, cache, tracker, spec=spec, grid_size=grid, progress=progress, key=key)
     count = getattr(src, "num_frames", None)  # LeRobot: from the metadata, without decoding every video again
     frames = sum(count(e) if count else src.load(e).data.batch_size[0] for e in src.episode_ids())
     frames *= model_cfg.num_views
