@@ -194,21 +194,29 @@ def check_config(saved: dict | None, current: dict, where: str) -> None:
         raise ValueError(f"{where} was written for another model config ({listed}); nothing was loaded")
 
 
+def check_state_matches(own: dict, theirs: dict, where: str, kept=None, shape_exempt=(), problems=()) -> set[str]:
+    """Raise ``ValueError`` naming every missing key, unexpected key and shape that differs between
+    ``theirs`` (a checkpoint's state) and ``own`` (the model's), over the keys ``kept(k)`` selects; the keys
+    in ``shape_exempt`` may differ in shape (the caller checks them and adds its findings as ``problems``).
+    Returns the kept keys of ``own``, the ones to load."""
+    kept = kept or (lambda k: True)
+    load = {k for k in own if kept(k)}
+    missing = sorted(load - set(theirs))
+    unexpected = sorted(k for k in theirs if kept(k) and k not in own)
+    shapes = [f"{k}: {list(theirs[k].shape)} vs {list(own[k].shape)}" for k in sorted(load - set(shape_exempt))
+              if k in theirs and theirs[k].shape != own[k].shape] + list(problems)
+    if missing or unexpected or shapes:
+        raise ValueError(f"{where}: weights do not match the model (missing {missing[:5]}, unexpected "
+                         f"{unexpected[:5]}, shape checkpoint vs model {shapes[:5]}); nothing was loaded")
+    return load
+
+
 def load_state_strictly(model: nn.Module, state: dict, where: str, ignore_prefix: str | None = None) -> None:
     """Load ``state`` only if every key and shape matches (frozen ``ignore_prefix`` weights aside,
     e.g. :data:`jopat_rl.modules.world_model.FROZEN_PREFIX`)."""
-    kept = (lambda k: not k.startswith(ignore_prefix)) if ignore_prefix else (lambda k: True)
-    own = {k: v for k, v in model.state_dict().items() if kept(k)}
-    theirs = {k: v for k, v in state.items() if kept(k)}
-    missing = sorted(set(own) - set(theirs))
-    unexpected = sorted(set(theirs) - set(own))
-    shapes = [f"{k}: {list(theirs[k].shape)} vs {list(own[k].shape)}" for k in own if k in theirs and theirs[k].shape != own[k].shape]
-    if missing or unexpected or shapes:
-        raise ValueError(
-            f"{where}: weights do not match the model (missing {missing[:5]}, unexpected {unexpected[:5]}, "
-            f"shape checkpoint vs model {shapes[:5]}); nothing was loaded"
-        )
-    model.load_state_dict(theirs, strict=False)
+    kept = (lambda k: not k.startswith(ignore_prefix)) if ignore_prefix else None
+    load = check_state_matches(model.state_dict(), state, where, kept)
+    model.load_state_dict({k: state[k] for k in load}, strict=False)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -228,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 __all__ = ["read_checkpoint", "UnsafeCheckpointError", "plain_data_problems", "check_plain_data", "convert",
-           "config_mismatch", "check_config", "load_state_strictly", "NON_ARCHITECTURAL_FIELDS"]
+           "config_mismatch", "check_config", "check_state_matches", "load_state_strictly", "NON_ARCHITECTURAL_FIELDS"]
 
 
 if __name__ == "__main__":

@@ -44,13 +44,20 @@ import torch
 from torch import nn
 
 from jopat_rl.atomic import atomic_torch_save
-from jopat_rl.checkpoint_io import check_config, check_plain_data, config_mismatch, load_state_strictly, read_checkpoint
+from jopat_rl.checkpoint_io import (
+    check_config,
+    check_plain_data,
+    check_state_matches,
+    config_mismatch,
+    load_state_strictly,
+    read_checkpoint,
+)
 from jopat_rl.config import JOPATConfig
 from jopat_rl.modules.world_model import FROZEN_PREFIX
 from jopat_rl.training.distributed import unwrap_model
 from jopat_rl.training.seeding import get_rng_state, set_rng_state
 
-__all__ = ["CheckpointManager", "load_world_model", "init_from_checkpoint", "read_init_source", "InitReport",
+__all__ = ["CheckpointManager", "load_world_model", "init_from_checkpoint", "ActionDimMismatch", "read_init_source", "InitReport",
            "REINIT_GROUPS"]
 
 _NAME = re.compile(r"^ckpt_(\d{8})\.pt$")
@@ -206,8 +213,17 @@ def read_init_source(path: str | os.PathLike) -> dict:
     return read_checkpoint(path)
 
 
-def init_from_checkpoint(model: nn.Module, path: str | os.PathLike, *, reinit=(), use_ema: bool = True,
-                         payload: dict | None = None) -> InitReport:
+class ActionDimMismatch(ValueError):
+    """:func:`init_from_checkpoint` of a checkpoint for another action size, without ``reinit=["action"]``
+    (``checkpoint`` and ``model``: the two ``action_dim`` values), so that a caller can say where its own
+    value came from."""
+
+    def __init__(self, checkpoint: int, model: int, message: str):
+        super().__init__(message)
+        self.checkpoint, self.model = checkpoint, model
+
+
+def init_from_checkpoint(model: nn.Module, path: str | os.PathLike, *, reinit=(), use_ema: bool = True) -> InitReport:
     """Initialise ``model`` (a fresh :class:`~jopat_rl.modules.JOPATWorldModel`) for finetuning from a checkpoint.
 
     ``path`` is a training checkpoint, a ``JOPATWorldModel.save`` file or a ``save_pretrained`` directory
@@ -244,8 +260,7 @@ def init_from_checkpoint(model: nn.Module, path: str | os.PathLike, *, reinit=()
         raise ValueError(f"init_from_reinit: unknown groups {unknown}; expected a subset of {sorted(REINIT_GROUPS)}")
     base = unwrap_model(model)
     where = f"init_from={path}"
-    if payload is None:  # payload: ``path`` already read
-        payload = read_init_source(path)
+    payload = read_init_source(path)
     if payload.get("frozen"):  # a save_pretrained directory: its latents must be the model's
         from jopat_rl.pretrained import check_frozen
 
@@ -262,7 +277,7 @@ def init_from_checkpoint(model: nn.Module, path: str | os.PathLike, *, reinit=()
     diff = {k: v for k, v in config_mismatch(saved, own).items() if k not in allowed}
     if "action_dim" in diff:
         a, b = diff["action_dim"]
-        raise ValueError(f"{where}: action_dim: the checkpoint has action_dim={a}, the model {b}; set "
+        raise ActionDimMismatch(a, b, f"{where}: action_dim: the checkpoint has action_dim={a}, the model {b}; set "
                          f"init_from_reinit=[action] to re-initialise the action layers "
                          f"({', '.join(p.rstrip('.') for p in REINIT_GROUPS['action'])}); nothing was loaded")
     if "task_names" in diff:
@@ -276,19 +291,11 @@ def init_from_checkpoint(model: nn.Module, path: str | os.PathLike, *, reinit=()
     kept = lambda k: not k.startswith(FROZEN_PREFIX) and not k.startswith(skip)  # noqa: E731
     mine = {k: v for k, v in base.state_dict().items() if not k.startswith(FROZEN_PREFIX)}
     theirs = {k: v for k, v in state.items() if not k.startswith(FROZEN_PREFIX)}
-    load = {k for k in mine if kept(k)}
     widen = {_FUSION_WEIGHT} if fresh_task else set()
-    missing = sorted(load - set(theirs))
-    unexpected = sorted(k for k in theirs if kept(k) and k not in mine)
-    shapes = [f"{k}: {list(theirs[k].shape)} vs {list(mine[k].shape)}" for k in sorted(load - widen)
-              if k in theirs and theirs[k].shape != mine[k].shape]
-    for k in widen & set(theirs):
-        a, b = theirs[k].shape, mine[k].shape
-        if a[0] != b[0] or a[1] > b[1]:
-            shapes.append(f"{k}: {list(a)} vs {list(b)} (cannot be widened)")
-    if missing or unexpected or shapes:
-        raise ValueError(f"{where}: weights do not match the model (missing {missing[:5]}, unexpected "
-                         f"{unexpected[:5]}, shape checkpoint vs model {shapes[:5]}); nothing was loaded")
+    unwidenable = [f"{k}: {list(theirs[k].shape)} vs {list(mine[k].shape)} (cannot be widened)"
+                   for k in sorted(widen & set(theirs) & set(mine))
+                   if theirs[k].shape[0] != mine[k].shape[0] or theirs[k].shape[1] > mine[k].shape[1]]
+    load = check_state_matches(mine, theirs, where, kept, shape_exempt=widen, problems=unwidenable)
     new = {k: theirs[k] for k in load - widen}
     report = InitReport(source=str(path), loaded=sorted(load - widen))
     for k in widen:

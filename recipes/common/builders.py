@@ -215,25 +215,21 @@ def make_model(model_cfg: JOPATConfig, init_from: str | os.PathLike | None = Non
     initialisation, and a checkpoint without task conditioning gets a fresh task embedding); what was
     re-initialised or added is printed."""
     from jopat_rl.modules import JOPATWorldModel
-    from jopat_rl.training.checkpoint import init_from_checkpoint, read_init_source
+    from jopat_rl.training.checkpoint import ActionDimMismatch, init_from_checkpoint
     from recipes.common.recipe_config import RecipeConfigError
 
     torch.manual_seed(seed)
+    model = JOPATWorldModel(model_cfg)
     if init_from:
-        payload = read_init_source(init_from)
-        saved = (payload.get("config") or {}).get("action_dim")
-        if "action" not in init_from_reinit and saved is not None and saved != model_cfg.action_dim:
+        try:
+            report = init_from_checkpoint(model, init_from, reinit=list(init_from_reinit), use_ema=use_ema)
+        except ActionDimMismatch as err:
             raise RecipeConfigError(
-                f"model.action_dim: the checkpoint init_from={init_from} has action_dim={saved}, but "
-                f"{action_dim_from} gives {model_cfg.action_dim}: finetune on data with {saved}-d "
-                f"actions, pretrain again with model.action_dim={model_cfg.action_dim}, or set "
-                f"init_from_reinit=[action] to re-initialise the action layers (another robot's actions)")
-        model = JOPATWorldModel(model_cfg)
-        report = init_from_checkpoint(model, init_from, reinit=list(init_from_reinit), use_ema=use_ema,
-                                      payload=payload)
+                f"model.action_dim: the checkpoint init_from={init_from} has action_dim={err.checkpoint}, but "
+                f"{action_dim_from} gives {err.model}: finetune on data with {err.checkpoint}-d "
+                f"actions, pretrain again with model.action_dim={err.model}, or set "
+                f"init_from_reinit=[action] to re-initialise the action layers (another robot's actions)") from err
         print("\n".join(report.lines()))
-    else:
-        model = JOPATWorldModel(model_cfg)
     if demo_actions is not None:
         model.action_norm.fit(demo_actions)
     if demo_states is not None and model_cfg.state_dim > 0:  # proprioception, normalised like the actions
