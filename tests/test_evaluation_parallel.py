@@ -235,3 +235,30 @@ def test_run_identity_is_the_evaluated_weights_for_a_file_or_a_model_directory(t
     assert run_identity(cfg, model) != ids["model_ema.pt"]
     cfg.env.max_steps = 77  # a setting that changes the episodes
     assert run_identity(cfg, JOPATWorldModel.load(tmp_path / "model_ema.pt")) != ids["model_ema.pt"]
+
+
+def test_the_evaluate_recipe_expert_baseline_plays_the_policy_s_own_layouts():
+    """``recipes.evaluate`` pairs its scripted-expert row with JOPAT: the expert's state-only env and JOPAT's pixel
+    env (``make_eval_env_factory``) start every spec from the same layout, and the expert plays exactly those
+    specs. Control: another spec is another layout, so equal states are not a property of every reset."""
+    from jopat_rl import JOPATConfig
+    from jopat_rl.evaluation.parallel import seed_episode
+    from recipes.common import builders
+
+    specs = episode_specs(["reach-v3"], seeds=[100], episodes=2, max_steps=30)
+    pixel_env = builders.make_eval_env_factory(JOPATConfig.tiny(action_dim=4), "corner", 30)
+    starts = []
+    for spec in specs:
+        states = []
+        for env in (pixel_env(task=spec.task, seed=spec.seed), STATE_ONLY("reach-v3", seed=spec.seed, max_steps=30)):
+            seed_episode(env, spec)
+            states.append(env.reset()["state"])
+            env.close()
+        assert torch.equal(states[0], states[1]), spec.key
+        starts.append(states[0])
+    assert not torch.equal(starts[0], starts[1])
+
+    expert, rnd = builders.evaluate_baselines("reach-v3", [100], 2, 30, specs=specs)
+    alone = evaluate_parallel(_experts(), specs, STATE_ONLY, **FAST)["reach-v3"]
+    assert expert.episodes == 2 and (expert.success_flags, expert.lengths) == (alone.success_flags, alone.lengths)
+    assert rnd.episodes == 2

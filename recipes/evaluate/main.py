@@ -20,7 +20,7 @@ def run(cfg) -> dict:
 
     from jopat_rl.atomic import atomic_write_text
     from jopat_rl.evaluation import evaluate
-    from jopat_rl.evaluation.parallel import evaluate_parallel, libero_init_state, seed_episode
+    from jopat_rl.evaluation.parallel import episode_specs, evaluate_parallel, libero_init_state, seed_episode
     from recipes.common import builders, stages
     from recipes.common.report import success_table, write_json
     from recipes.evaluate import utils
@@ -45,8 +45,12 @@ def run(cfg) -> dict:
                                    progress=True)
     rows = {f"JOPAT {t}": r for t, r in report.results.items()}
     if cfg.env.kind == "metaworld" and cfg.eval.baselines:
+        # the expert plays the first eval.baseline_episodes of JOPAT's own episodes (same layouts, paired)
+        n = min(int(cfg.eval.baseline_episodes), int(cfg.eval.episodes))
+        paired = None if cfg.eval.video else episode_specs(task_list, list(cfg.eval.seeds), n, int(cfg.env.max_steps))
         for t in task_list:
-            e, r = builders.evaluate_baselines(t, list(cfg.eval.seeds), cfg.eval.baseline_episodes, cfg.env.max_steps)
+            e, r = builders.evaluate_baselines(t, list(cfg.eval.seeds), n, cfg.env.max_steps, specs=paired,
+                                               num_workers=int(cfg.eval.num_workers))
             rows[f"scripted expert {t}"], rows[f"random {t}"] = e, r
     text = "## Per task\n\n" + report.table() + "\n\n## With baselines\n\n" + success_table(rows) + "\n"
     if cfg.env.kind == "libero":
