@@ -107,8 +107,14 @@ def test_ablate_smoke(tmp_path):
     # resumable: a second run finds every episode on disk and plays none
     episodes = tmp_path / "run" / "joint" / "seed0" / "episodes" / "reach-v3.json"
     before = episodes.stat().st_mtime_ns
+    wall = json.loads((tmp_path / "run" / "joint" / "seed0" / "wall_time.json").read_text())
+    assert len(wall["runs"]) == 1 and wall["runs"][0]["finished"] and wall["seconds"] > 0
+    assert wall["runs"][0]["commit"] and wall["runs"][0]["machine"]
+    assert out["job_wall_time_s"]["joint"][0] == wall["seconds"]
     main.run(cfg)
     assert episodes.stat().st_mtime_ns == before
+    # the pass over the finished job is not counted as more time on it
+    assert json.loads((tmp_path / "run" / "joint" / "seed0" / "wall_time.json").read_text()) == wall
 
 
 @pytest.mark.slow

@@ -79,8 +79,6 @@ def run_job(cfg, data, arm: str, seed: int, run_dir: Path) -> bool:
     """Train and evaluate one (arm, seed) unless another live process holds it; True if it ran."""
     from recipes.ablate import utils
     from recipes.ablate.report import provenance
-    from recipes.common import builders
-    from recipes.common.report import write_json
 
     folder = utils.job_dir(run_dir, arm, seed)
     with utils.claim(folder) as mine:
@@ -89,22 +87,33 @@ def run_job(cfg, data, arm: str, seed: int, run_dir: Path) -> bool:
             return False
         scfg = utils.seed_config(cfg, seed)
         t0 = time.perf_counter()
-        with timeit(f"train/{arm}"):
-            model = train_arm(scfg, data, arm, cfg.arms[arm], folder)
-        if model.cfg.has_track and not (folder / "track_metrics.json").exists():
-            with timeit(f"track_metrics/{arm}"):
-                write_json(folder / "track_metrics.json", track_metrics(cfg, model, seed))
-        factory = builders.make_eval_env_factory(model.cfg, cfg.data.camera, int(cfg.eval.max_steps),
-                                                 layout_seed=int(cfg.eval.layout_seed))
-        meta = {"arm": arm, "seed": seed, "variant": cfg.arms[arm].variant,
-                "pretrained": bool(cfg.arms[arm].pretrained), **provenance()}
-        for task in utils.tasks(cfg):
-            with timeit(f"evaluate/{arm}"):
-                eps = evaluate_cell(cfg, lambda n: builders.make_policy(model, seed=seed), factory, task,
-                                    folder / "episodes" / f"{task}.json", {**meta, "task": task})
-            print(f"[ablate] {arm} seed {seed} {task}: {sum(e['success'] for e in eps)}/{len(eps)}", flush=True)
+        with utils.wall_time_record(folder, provenance()):
+            _train_and_evaluate(cfg, scfg, data, arm, seed, folder)
         print(f"[ablate] {arm} seed {seed}: done in {(time.perf_counter() - t0) / 60:.1f} min", flush=True)
         return True
+
+
+def _train_and_evaluate(cfg, scfg, data, arm: str, seed: int, folder: Path) -> None:
+    """Train (resuming) the job's model, then its missing track metrics and episodes."""
+    from recipes.ablate import utils
+    from recipes.ablate.report import provenance
+    from recipes.common import builders
+    from recipes.common.report import write_json
+
+    with timeit(f"train/{arm}"):
+        model = train_arm(scfg, data, arm, cfg.arms[arm], folder)
+    if model.cfg.has_track and not (folder / "track_metrics.json").exists():
+        with timeit(f"track_metrics/{arm}"):
+            write_json(folder / "track_metrics.json", track_metrics(cfg, model, seed))
+    factory = builders.make_eval_env_factory(model.cfg, cfg.data.camera, int(cfg.eval.max_steps),
+                                             layout_seed=int(cfg.eval.layout_seed))
+    meta = {"arm": arm, "seed": seed, "variant": cfg.arms[arm].variant,
+            "pretrained": bool(cfg.arms[arm].pretrained), **provenance()}
+    for task in utils.tasks(cfg):
+        with timeit(f"evaluate/{arm}"):
+            eps = evaluate_cell(cfg, lambda n: builders.make_policy(model, seed=seed), factory, task,
+                                folder / "episodes" / f"{task}.json", {**meta, "task": task})
+        print(f"[ablate] {arm} seed {seed} {task}: {sum(e['success'] for e in eps)}/{len(eps)}", flush=True)
 
 
 def run_baselines(cfg, run_dir: Path) -> None:

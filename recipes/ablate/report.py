@@ -17,6 +17,7 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 
+from jopat_rl.atomic import atomic_write_text
 from recipes.ablate import utils
 from recipes.common.report import _subplots, write_json
 
@@ -224,12 +225,14 @@ def plot(cfg, s: dict, path: Path) -> Path | None:
 def write_report(cfg, run_dir: Path) -> dict:
     s = summarise(cfg, run_dir)
     text = f"# JOPAT multi-task benchmark\n\n{budget_text(cfg)}\n\n{table_text(cfg, s)}"
-    (run_dir / "table.md").write_text(text)
+    atomic_write_text(run_dir / "table.md", text)
     png = plot(cfg, s, run_dir / "benchmark.png")
     metrics = {
         "arms": {a: {k: v for k, v in r.items() if k != "success"} for a, r in s["arms"].items()},
         "differences": s["differences"], "reference_arm": s["reference"], "baselines": s["baselines"],
         "track_metrics": s["tracks"], "episodes_so_far": s["counts"],
+        "job_wall_time_s": {a: {int(sd): utils.job_wall_time(utils.job_dir(run_dir, a, int(sd))) for sd in cfg.seeds}
+                        for a in cfg.arms},
         "budget": budget_text(cfg), "files": {"table": str(run_dir / "table.md"), "plot": str(png) if png else None},
         "config": OmegaConf.to_container(cfg, resolve=True), **provenance(),
     }

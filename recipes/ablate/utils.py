@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import time
 from pathlib import Path
 
 from omegaconf import OmegaConf
@@ -140,6 +141,39 @@ def claim(folder: Path):
     finally:
         if mine:
             lock.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def wall_time_record(folder: Path, provenance: dict):
+    """Append this process's time on the job to ``folder/wall_time.json`` (one entry per run or resume, with
+    its commit, machine and command, and whether it finished), so a job's wall time survives interruptions.
+    A job already recorded as finished is not recorded again (a rerun only passes over it). A SIGKILLed run
+    writes no entry: its time is missing from the sum."""
+    from recipes.common.report import write_json
+
+    path = Path(folder) / "wall_time.json"
+    if path.exists() and json.loads(path.read_text())["runs"][-1]["finished"]:
+        yield
+        return
+    start, t0, finished = time.time(), time.perf_counter(), False
+
+    def write():
+        runs = json.loads(path.read_text())["runs"] if path.exists() else []
+        runs.append({"start": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(start)),
+                     "seconds": round(time.perf_counter() - t0, 1), "finished": finished, **provenance})
+        write_json(path, {"runs": runs, "seconds": round(sum(r["seconds"] for r in runs), 1)})
+
+    try:
+        yield
+        finished = True
+    finally:
+        write()
+
+
+def job_wall_time(folder: Path) -> float | None:
+    """The seconds recorded by :func:`wall_time_record` for one job (``None``: none recorded)."""
+    path = Path(folder) / "wall_time.json"
+    return float(json.loads(path.read_text())["seconds"]) if path.exists() else None
 
 
 # --- episode files -----------------------------------------------------------------------------
