@@ -7,6 +7,7 @@ re-derived from depth re-projection as the Meta-World tracker is checked.
 The LIBERO tests build a LIBERO env (6-10 s) and render at 224: ``@pytest.mark.slow``.
 """
 import os
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -440,3 +441,134 @@ def test_docstring_examples_run(tmp_path, monkeypatch):
     for m in (mod, gt_mod):
         res = doctest.testmod(m, optionflags=doctest.ELLIPSIS)
         assert res.attempted > 0 and res.failed == 0, (m.__name__, res)
+
+
+# -- proprioception and several cameras (no simulator) -------------------------------------------------------
+def _unit_quats(n, seed=0):
+    q = np.random.default_rng(seed).normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[0] = [0.0, 0.0, 0.0, 1.0]  # the identity: a zero axis-angle
+    q[1, 3] = -abs(q[1, 3])  # w < 0: an angle above pi, whose sign must survive
+    return q
+
+
+def test_axis_angle_inverts_robosuite_quat2axisangle():
+    """The reference is robosuite's own ``quat2axisangle``, which LIBERO's ``create_dataset.py`` stores as
+    ``ee_states``: the quaternion comes back exactly, its sign included."""
+    transform_utils = pytest.importorskip("robosuite.utils.transform_utils")
+    from jopat_rl.data.libero_hdf5 import axisangle_to_quat
+
+    q = _unit_quats(64)
+    aa = np.stack([transform_utils.quat2axisangle(x.copy()) for x in q])
+    np.testing.assert_allclose(axisangle_to_quat(aa), q, atol=1e-9)
+    assert not np.allclose(axisangle_to_quat(aa)[1], -q[1], atol=1e-3)  # not only up to sign
+
+
+def _proprio_demo(T, seed, size=8, robot_states=True):
+    """A demo with both cameras and the proprioception of LIBERO's create_dataset.py (ee_states through
+    robosuite's quat2axisangle), and, like regenerated files, robot_states (gripper, position, quaternion)."""
+    transform_utils = pytest.importorskip("robosuite.utils.transform_utils")
+    rng = np.random.default_rng(seed)
+    pos, quat, grip = rng.normal(size=(T, 3)), _unit_quats(T, seed), rng.uniform(-0.04, 0.04, (T, 2))
+    demo = _demo(T, seed, size)
+    demo["obs"]["eye_in_hand_rgb"] = np.full((T, size, size, 3), 7, np.uint8)  # a distinct wrist view
+    demo["obs"]["ee_states"] = np.hstack([pos, np.stack([transform_utils.quat2axisangle(x.copy()) for x in quat])])
+    demo["obs"]["gripper_states"] = grip
+    if robot_states:
+        demo["robot_states"] = np.hstack([grip, pos, quat])
+    return demo, np.hstack([pos, quat, grip]).astype(np.float32)  # the env's state layout
+
+
+@needs_h5py
+def test_state_and_two_cameras_come_out_in_the_env_layout(tmp_path):
+    demo, want = _proprio_demo(6, 1)
+    old, _ = _proprio_demo(6, 1, robot_states=False)  # LIBERO's own files: ee_states + gripper_states only
+    info = {"problem_info": {"language_instruction": "open the drawer"}, "env_args": {"bddl_file": "x.bddl"}}
+    src = LiberoHDF5Source(write_libero_hdf5(tmp_path / "a.hdf5", [demo], **info),
+                           camera=["agentview_rgb", "eye_in_hand_rgb"], state=True)
+    ep = src.load(0)
+    torch.testing.assert_close(ep.data["state"], torch.from_numpy(want))
+    assert src.state_dim == 9 and src.action_dim == 7 and src.num_frames(0) == 6
+    assert ep.data["views"].shape == (6, 2, 3, 8, 8) and torch.equal(ep.data["views"][:, 0], ep.data["pixels"])
+    assert (ep.data["views"][:, 1] == 7).all() and not (ep.data["views"][:, 0] == 7).all()
+    ep_old = LiberoHDF5Source(write_libero_hdf5(tmp_path / "b.hdf5", [old], **info), state=True).load(0)
+    torch.testing.assert_close(ep_old.data["state"], torch.from_numpy(want), atol=1e-6, rtol=0)
+    assert "state" not in LiberoHDF5Source(tmp_path / "a.hdf5").load(0).data.keys()
+    # bad input names the key
+    bare = write_libero_hdf5(tmp_path / "c.hdf5", [_demo(4, 2)], **info)
+    with pytest.raises(DataError, match=r"state=True needs robot_states or obs/ee_states \+ obs/gripper_states; "
+                                        r"obs/ee_states is missing"):
+        LiberoHDF5Source(bare, state=True).load(0)
+    with pytest.raises(ValueError, match=r"replay=True renders one camera"):
+        LiberoHDF5Source(bare, camera=["agentview_rgb", "eye_in_hand_rgb"], replay=True)
+
+
+@needs_h5py
+def test_the_finetune_recipe_trains_on_libero_files_with_two_cameras_state_and_tasks(tmp_path, one_thread):
+    """``data.kind=libero_hdf5`` (docs/data.md): two task files in a suite folder, both cameras and the state;
+    the batches hold each file's frames, state and task index, and the recipe trains."""
+    from hydra import compose, initialize_config_dir
+
+    from jopat_rl import keys as K
+    from jopat_rl.modules import JOPATWorldModel
+    from recipes.common import stages
+    from recipes.finetune import main as ft
+
+    root = Path(__file__).resolve().parents[1]
+    tasks = ["open the drawer", "close the drawer"]
+    states = {}
+    for i, task in enumerate(tasks):
+        demo, states[task] = _proprio_demo(24, 10 + i, size=16)
+        write_libero_hdf5(tmp_path / "suite" / f"task{i}_demo.hdf5", [demo],
+                          problem_info={"language_instruction": task}, env_args={"bddl_file": "x.bddl"})
+    overrides = libero_hdf5_overrides(tmp_path / "suite") + [
+        f"run_dir={tmp_path}/run", f"work_dir={tmp_path}/cache", "device=cpu", "progress=false", "+model.depth=1",
+        "finetune.steps=2", "finetune.batch_size=4", "finetune.warmup_steps=1", "finetune.ckpt_every=0",
+        "finetune.log_every=1", "eval.episodes=0"]
+    with initialize_config_dir(config_dir=str(root / "recipes" / "finetune"), version_base=None):
+        cfg = compose(config_name="config", overrides=overrides)
+    res = ft.run(cfg)
+    assert res["steps"] == 2 and np.isfinite(res["final_loss"])
+    model = JOPATWorldModel.load(res["model_ema"])
+    assert (model.cfg.num_views, model.cfg.state_dim, model.cfg.action_dim) == (2, 9, 7)
+    assert sorted(model.cfg.task_names) == sorted(tasks) and model.cfg.task_conditioning != "none"
+
+    data = stages.make_data(cfg, batch_size=8, progress=False)
+    assert data.info["kind"] == "libero_hdf5" and data.info["cameras"] == ["agentview_rgb", "eye_in_hand_rgb"]
+    b = data.demo.sample()
+    assert b[K.PIXELS_HISTORY].shape[1:3] == (2, 2) and b[K.STATE].shape == (8, 9)
+    names = data.info["task_names"]
+    for s, ti in zip(b[K.STATE], b[K.TASK_INDEX]):
+        rows = torch.from_numpy(states[names[int(ti)]])
+        assert (rows - s).abs().sum(-1).min() < 1e-5, "each window's state is a row of its own task's file"
+
+
+def libero_hdf5_overrides(folder):
+    """The command of docs/data.md ("LIBERO HDF5 demos through the recipes"), as Hydra overrides."""
+    return ["data.kind=libero_hdf5", f"+data.files={folder}", "+data.camera_key=[agentview_rgb,eye_in_hand_rgb]",
+            "+data.state=true", "+model.num_views=2", "+model.state_dim=9"]
+
+
+def test_docs_show_the_libero_hdf5_command():
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "data.md").read_text()
+    for o in libero_hdf5_overrides("/path/to/libero_spatial"):
+        assert o in doc, f"docs/data.md lacks the override {o!r}"
+
+
+@pytest.mark.slow
+@needs_h5py
+def test_recorded_state_is_the_env_state_of_the_same_rollout(libero_file, one_thread):
+    """The reference is torchrl's ``LiberoEnv`` itself: the ``state`` it emits while replaying the demo's actions
+    from the same fixed init state equals the state the source reads back from the file."""
+    from torchrl.envs.utils import step_mdp
+
+    env, path, demo = libero_file
+    got = LiberoHDF5Source(path, state=True).load(0).data["state"]
+    td = env.reset()
+    seen = [td["state"].clone()]
+    for a in demo["actions"][:-1]:
+        td["action"] = torch.as_tensor(a, dtype=torch.float32)
+        td = step_mdp(env.step(td))
+        seen.append(td["state"].clone())
+    torch.testing.assert_close(got, torch.stack(seen).float(), atol=1e-4, rtol=0)
+    assert (got[-1] - got[0]).abs().max() > 1e-2, "the scripted actions move the arm: the states are not constant"

@@ -181,9 +181,9 @@ def recipe_source_name(kind: str, ident: str) -> str:
     """
     if kind == "lerobot":
         return str(ident).replace("/", "_")
-    if kind == "video_folder":
+    if kind in ("video_folder", "libero_hdf5"):  # the folder (or the first file) of the data
         return Path(ident).name
-    raise ValueError(f"recipe track caches exist for lerobot and video_folder sources, not kind={kind!r}")
+    raise ValueError(f"recipe track caches exist for lerobot, video_folder and libero_hdf5 sources, not kind={kind!r}")
 
 
 def recipe_cache_dir(work_dir, kind: str, name: str, source, tracker, spec: WindowSpec, grid_size: int,

@@ -393,6 +393,27 @@ def _check_lerobot_model(src, d: dict, model_cfg: JOPATConfig, action_dim: int |
     return action_dim
 
 
+def _check_libero_hdf5_model(src, model_cfg: JOPATConfig, action_dim: int | None) -> int:
+    """The files' action width, after refusing a model whose inputs disagree with them: ``model.action_dim``,
+    ``model.num_views`` (one per ``data.camera_key``) and ``model.state_dim`` (9 with ``data.state=true``)."""
+    from recipes.common.recipe_config import RecipeConfigError
+
+    found = src.action_dim
+    if action_dim is not None and int(action_dim) != found:
+        raise RecipeConfigError(f"model.action_dim={action_dim}, but the LIBERO files have {found}-d actions: leave "
+                                f"model.action_dim null to take it from the data")
+    cams = src.camera_keys
+    if model_cfg.num_views != len(cams):
+        raise RecipeConfigError(f"model.num_views={model_cfg.num_views}, but data.camera_key gives {len(cams)} "
+                                f"camera(s) {cams}: pass +model.num_views={len(cams)}")
+    if model_cfg.state_dim != src.state_dim:
+        hint = ("+data.state=true (the env's 9-d eef position, quaternion and gripper)" if not src.state
+                else f"+model.state_dim={src.state_dim}")
+        raise RecipeConfigError(f"model.state_dim={model_cfg.state_dim}, but the LIBERO data gives "
+                                f"{src.state_dim}-d states: pass {hint}, or +model.state_dim={src.state_dim}")
+    return found
+
+
 def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch_size: int, action_free: bool,
                      progress: bool = True, action_dim: int | None = None) -> MetaWorldData:
     """Buffers from a folder of videos (``kind="video_folder"``, always action-free) or a local LeRobot v3
@@ -411,7 +432,13 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
     must match its width), ``tasks`` and ``demos_per_task`` (episode subsets). Each window gets its
     episode's ``task_index``: in ``model.task_names`` for a task-conditioned model, else, for data of
     several tasks, in the dataset's task order (reported as ``info["task_names"]``).
-    The track cache's folder names the tracked camera, so another camera never reuses its tracks."""
+    The track cache's folder names the tracked camera, so another camera never reuses its tracks.
+
+    LIBERO demo files (``kind="libero_hdf5"``, :class:`~jopat_rl.data.libero_hdf5.LiberoHDF5Source`): ``files``
+    (a suite folder, a file or a list), ``camera_key`` (``agentview_rgb`` by default, or a list with
+    ``eye_in_hand_rgb``), ``state`` (the env's 9-d proprioception) and ``replay`` (re-render the recorded
+    states in LIBERO: frames at the model's size and exact ground-truth tracks). Tasks as for LeRobot, from
+    each file's language instruction."""
     from jopat_rl.data.buffers import FrameStore, samples_from_source, window_buffer
     from jopat_rl.data.sources import LeRobotSource, VideoFolderSource
     from jopat_rl.data.track_cache import TrackCache, extract_tracks, recipe_source_name
@@ -430,6 +457,22 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
                                     "pass +model.num_views=1")
         src, action_free = VideoFolderSource(d["folder"], size=size, fps=d.get("fps")), True
         name = recipe_source_name(kind, d["folder"])
+    elif kind == "libero_hdf5":
+        from jopat_rl.data.libero_hdf5 import LiberoHDF5Source, libero_hdf5_files
+
+        files = libero_hdf5_files(d["files"])
+        src = LiberoHDF5Source(files, camera=d.get("camera_key") or "agentview_rgb", size=size,
+                               replay=bool(d.get("replay", False)), image_size=model_cfg.image_size,
+                               state=bool(d.get("state", False)))
+        name = recipe_source_name(kind, d["files"] if isinstance(d["files"], str) else files[0])
+        action_dim = _check_libero_hdf5_model(src, model_cfg, action_dim)
+        task_names = list(model_cfg.task_names) if model_cfg.task_conditioning != "none" else (
+            list(dict.fromkeys(src.tasks())) if len(set(src.tasks())) > 1 else None)
+        if task_names:
+            try:
+                task_index = src.task_index_map(task_names)
+            except ValueError as err:
+                raise RecipeConfigError(str(err)) from err
     else:
         src = LeRobotSource(d["repo_id"], d["root"], camera_key=d.get("camera_key"), size=size,
                             action_key=d.get("action_key", "action"), state_key=d.get("state_key"),
@@ -468,9 +511,11 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
     actions = None if action_free else samples["action_chunk"].reshape(-1, action_dim)
     info = {"kind": kind, "windows": int(samples.batch_size[0]), "frames": frames, "action_dim": int(action_dim),
             "episodes": len(src)}
-    if kind == "lerobot":
-        info.update(cameras=list(src.camera_keys), state_key=src.state_key, state_dim=src.state_dim,
+    if kind in ("lerobot", "libero_hdf5"):
+        info.update(cameras=list(src.camera_keys), state_dim=src.state_dim,
                     tasks=sorted({src.episode_task(e) for e in src.episode_ids()}))
+        if kind == "lerobot":
+            info["state_key"] = src.state_key
         if task_names:
             info["task_names"] = task_names  # the strings task_index indexes, in index order
     states = samples[K.STATE] if K.STATE in samples.keys() and not action_free else None

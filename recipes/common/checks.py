@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 from jopat_rl.config import VARIANTS
 from jopat_rl.envs.metaworld import METAWORLD_CAMERAS
@@ -124,6 +125,7 @@ DATA_OPTIONS = {
     "video_folder": ("folder", "fps", *TRACKER_OPTIONS),
     "lerobot": ("repo_id", "root", "camera_key", "action_key", "state_key", "tasks", "demos_per_task",
                 *TRACKER_OPTIONS),
+    "libero_hdf5": ("files", "camera_key", "state", "replay", *TRACKER_OPTIONS),
 }
 LATENT_CACHE = (True, False, "auto")
 
@@ -143,12 +145,7 @@ def _check_lerobot(c) -> None:
                   + (" (a local LeRobot v3 dataset folder)" if key == "root" else " (e.g. local/my_dataset)"))
     if c.get("data.root", _ABSENT) is not _ABSENT:
         c.path("data.root", "dir", " (a local LeRobot v3 dataset folder; nothing is downloaded)")
-    cams = c.get("data.camera_key", None)
-    if cams is not None and not isinstance(cams, str):
-        cams = list(cams)
-        if not cams or not all(isinstance(k, str) for k in cams) or len(set(cams)) != len(cams):
-            c.add(f"data.camera_key: expected a camera key or a list of distinct keys, e.g. "
-                  f"'[observation.images.front,observation.images.wrist]', got {cams}")
+    _check_camera_keys(c)
     for key in ("action_key", "state_key"):
         v = c.get(f"data.{key}", None)
         if v is not None and not isinstance(v, str):
@@ -158,6 +155,31 @@ def _check_lerobot(c) -> None:
         c.add(f"data.tasks: expected a non-empty list of task strings (or null: all tasks), got {tasks!r}")
     if c.get("data.demos_per_task", None) is not None:
         c.integer("data.demos_per_task", 1)
+
+
+def _check_camera_keys(c) -> None:
+    cams = c.get("data.camera_key", None)
+    if cams is not None and not isinstance(cams, str):
+        cams = list(cams)
+        if not cams or not all(isinstance(k, str) for k in cams) or len(set(cams)) != len(cams):
+            c.add(f"data.camera_key: expected a camera key or a list of distinct keys, e.g. "
+                  f"'[observation.images.front,observation.images.wrist]', got {cams}")
+
+
+def _check_libero_hdf5(c) -> None:
+    files = c.get("data.files", _ABSENT)
+    if files is _ABSENT or files is None:
+        c.add(f"data.files: missing; data.kind=libero_hdf5 needs it: pass {_opt('files', c)}... (a LIBERO suite "
+              "folder of .hdf5 demo files, one file, or a list of files)")
+    else:
+        for f in ([files] if isinstance(files, str) else list(files)):
+            if not isinstance(f, str) or not Path(f).exists():
+                c.add(f"data.files: {f!r} does not exist (expected a folder of LIBERO .hdf5 files or a file)")
+    _check_camera_keys(c)
+    for key in ("state", "replay"):
+        v = c.get(f"data.{key}", None)
+        if v is not None and not isinstance(v, bool):
+            c.add(f"data.{key}: expected true or false, got {v!r}")
 
 
 def check_data(c, need_demos: bool = True, need_video: bool = False) -> None:
@@ -182,6 +204,9 @@ def check_data(c, need_demos: bool = True, need_video: bool = False) -> None:
         return
     if kind == "lerobot":
         _check_lerobot(c)
+        return
+    if kind == "libero_hdf5":
+        _check_libero_hdf5(c)
         return
     c.metaworld_tasks("data.task")
     c.metaworld_tasks("data.video_tasks")

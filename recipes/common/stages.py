@@ -22,7 +22,8 @@ from recipes.common.checks import train_config
 
 def make_data(cfg, *, demos: bool = True, videos: bool = True, batch_size: int, progress: bool = True):
     """Replay buffers for ``data.kind``: ``metaworld`` (default, no download), ``synthetic``,
-    ``video_folder`` (action-free, LK tracks) or ``lerobot`` (demonstrations, LK tracks).
+    ``video_folder`` (action-free, LK tracks), ``lerobot`` (demonstrations, LK tracks) or ``libero_hdf5``
+    (LIBERO's demo files: LK tracks, or exact simulator tracks with ``data.replay=true``).
 
     The windows are the model's (``WindowSpec.from_config(cfg_model(cfg))``). Building the data
     reads only the model's shapes, never ``action_dim``: that comes from the data afterwards
@@ -34,7 +35,7 @@ def make_data(cfg, *, demos: bool = True, videos: bool = True, batch_size: int, 
     kind = d.get("kind", "metaworld")
     if kind == "synthetic":
         return builders.make_synthetic_data(cfg_model(cfg), int(d.get("num_samples", 64)), batch_size, seed=d.seed)
-    if kind in ("video_folder", "lerobot"):
+    if kind in ("video_folder", "lerobot", "libero_hdf5"):
         with timeit("data"):
             return _latents(cfg, builders.make_folder_data(
                 kind, dict(OmegaConf.to_container(d, resolve=True)), cfg_model(cfg), cfg.work_dir, batch_size,
