@@ -572,3 +572,27 @@ def test_recorded_state_is_the_env_state_of_the_same_rollout(libero_file, one_th
         seen.append(td["state"].clone())
     torch.testing.assert_close(got, torch.stack(seen).float(), atol=1e-4, rtol=0)
     assert (got[-1] - got[0]).abs().max() > 1e-2, "the scripted actions move the arm: the states are not constant"
+
+
+@needs_h5py
+def test_libero_hdf5_data_refuses_a_model_that_disagrees_with_the_files(tmp_path):
+    from jopat_rl import JOPATConfig
+    from recipes.common import builders
+    from recipes.common.recipe_config import RecipeConfigError
+
+    demo, _ = _proprio_demo(6, 3)
+    path = write_libero_hdf5(tmp_path / "suite" / "t.hdf5", [demo], problem_info={"language_instruction": "x"},
+                             env_args={"bddl_file": "x.bddl"})
+    two = {"files": str(path), "camera_key": ["agentview_rgb", "eye_in_hand_rgb"]}
+    cases = [
+        (two, JOPATConfig.tiny(), None, r"model.num_views=1, but data.camera_key gives 2 camera\(s\) "
+                                        r"\['agentview_rgb', 'eye_in_hand_rgb'\]: pass \+model.num_views=2"),
+        ({"files": str(path)}, JOPATConfig.tiny(state_dim=9), None, r"model.state_dim=9, but the LIBERO data gives "
+                                                                    r"0-d states: pass \+data.state=true"),
+        ({"files": str(path)}, JOPATConfig.tiny(), 4, r"model.action_dim=4, but the LIBERO files have 7-d actions"),
+        ({"files": str(tmp_path / "none")}, JOPATConfig.tiny(), None, r"LIBERO demo file or folder .*none does not exist"),
+    ]
+    for d, model_cfg, action_dim, match in cases:
+        with pytest.raises((RecipeConfigError, FileNotFoundError), match=match):
+            builders.make_folder_data("libero_hdf5", d, model_cfg, tmp_path / "work", 2, action_free=False,
+                                      progress=False, action_dim=action_dim)

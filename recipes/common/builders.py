@@ -363,6 +363,14 @@ def make_synthetic_data(model_cfg: JOPATConfig, num_samples: int, batch_size: in
                           "action_dim": model_cfg.action_dim})
 
 
+def _check_num_views(model_cfg: JOPATConfig, cams) -> None:
+    from recipes.common.recipe_config import RecipeConfigError
+
+    if model_cfg.num_views != len(cams):
+        raise RecipeConfigError(f"model.num_views={model_cfg.num_views}, but data.camera_key gives {len(cams)} "
+                                f"camera(s) {list(cams)}: pass +model.num_views={len(cams)}")
+
+
 def _check_lerobot_model(src, d: dict, model_cfg: JOPATConfig, action_dim: int | None) -> int | None:
     """The data's action width, after refusing a model whose inputs disagree with the LeRobot source:
     ``model.action_dim`` (read from ``meta/info.json``, so before any decoding or track work),
@@ -379,10 +387,7 @@ def _check_lerobot_model(src, d: dict, model_cfg: JOPATConfig, action_dim: int |
     elif action_dim is None:
         raise RecipeConfigError(f"model.action_dim: the LeRobot dataset {d['repo_id']} has no actions to take "
                                 f"it from; set model.action_dim")
-    cams = src.camera_keys
-    if model_cfg.num_views != len(cams):
-        raise RecipeConfigError(f"model.num_views={model_cfg.num_views}, but data.camera_key gives {len(cams)} "
-                                f"camera(s) {cams}: pass +model.num_views={len(cams)}")
+    _check_num_views(model_cfg, src.camera_keys)
     if model_cfg.state_dim != src.state_dim:
         if src.state_key is None:
             raise RecipeConfigError(f"model.state_dim={model_cfg.state_dim} needs states: pass "
@@ -402,10 +407,7 @@ def _check_libero_hdf5_model(src, model_cfg: JOPATConfig, action_dim: int | None
     if action_dim is not None and int(action_dim) != found:
         raise RecipeConfigError(f"model.action_dim={action_dim}, but the LIBERO files have {found}-d actions: leave "
                                 f"model.action_dim null to take it from the data")
-    cams = src.camera_keys
-    if model_cfg.num_views != len(cams):
-        raise RecipeConfigError(f"model.num_views={model_cfg.num_views}, but data.camera_key gives {len(cams)} "
-                                f"camera(s) {cams}: pass +model.num_views={len(cams)}")
+    _check_num_views(model_cfg, src.camera_keys)
     if model_cfg.state_dim != src.state_dim:
         hint = ("+data.state=true (the env's 9-d eef position, quaternion and gripper)" if not src.state
                 else f"+model.state_dim={src.state_dim}")
