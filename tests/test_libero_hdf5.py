@@ -596,3 +596,33 @@ def test_libero_hdf5_data_refuses_a_model_that_disagrees_with_the_files(tmp_path
         with pytest.raises((RecipeConfigError, FileNotFoundError), match=match):
             builders.make_folder_data("libero_hdf5", d, model_cfg, tmp_path / "work", 2, action_free=False,
                                       progress=False, action_dim=action_dim)
+
+
+@needs_h5py
+def test_track_cache_command_fills_the_folder_the_libero_hdf5_recipe_reads(tmp_path, one_thread, capsys):
+    """``--source libero_hdf5:DIR --work-dir`` (docs/data.md) extracts ahead of time into the folder that
+    ``data.kind=libero_hdf5`` with the same files, cameras and size reads: the recipe then extracts nothing."""
+    from jopat_rl import JOPATConfig
+    from jopat_rl.data import track_cache
+    from recipes.common.builders import make_folder_data
+
+    for i in range(2):
+        demo, _ = _proprio_demo(24, 20 + i, size=16)
+        write_libero_hdf5(tmp_path / "suite" / f"task{i}_demo.hdf5", [demo],
+                          problem_info={"language_instruction": f"task {i}"}, env_args={"bddl_file": "x.bddl"})
+    cams = ["agentview_rgb", "eye_in_hand_rgb"]
+    work = tmp_path / "work"
+    stats = track_cache.main(["--source", f"libero_hdf5:{tmp_path / 'suite'}", "--work-dir", str(work), "--size",
+                              "64", "--preset", "tiny", "--camera-key", *cams, "--no-progress"])
+    assert stats["computed"] == 2
+    printed = capsys.readouterr().out.split("track cache: ")[1].split("\n")[0]
+    assert [str(f) for f in (work / "tracks").iterdir()] == [printed]
+    calls, real = [], track_cache.extract_tracks
+    try:
+        track_cache.extract_tracks = lambda *a, **kw: calls.append(real(*a, **kw)) or calls[-1]
+        make_folder_data("libero_hdf5", {"files": str(tmp_path / "suite"), "camera_key": cams, "state": True},
+                         JOPATConfig.tiny(num_views=2, state_dim=9), work, 2, action_free=False, progress=False)
+    finally:
+        track_cache.extract_tracks = real
+    assert calls and calls[0]["computed"] == 0 and calls[0]["cached"] == 2, calls
+    assert [str(f) for f in (work / "tracks").iterdir()] == [printed]

@@ -457,13 +457,14 @@ def _source_name(spec: str) -> tuple[str, str]:
     kind, _, rest = spec.partition(":")
     if kind == "lerobot":
         return kind, recipe_source_name(kind, rest.partition("@")[0])
-    if kind == "video_folder":
+    if kind in ("video_folder", "libero_hdf5"):
         return kind, recipe_source_name(kind, rest)
-    raise ValueError(f"--work-dir: the recipes read track caches of lerobot:... and video_folder:... sources, "
+    raise ValueError(f"--work-dir: the recipes read track caches of lerobot:..., video_folder:... and libero_hdf5:... "
+                     f"sources, "
                      f"not {spec!r}; give --cache instead")
 
 
-def _make_source(spec: str, size: int | None, fps: float | None, camera_key=None):
+def _make_source(spec: str, size: int | None, fps: float | None, camera_key=None, replay: bool = False):
     kind, _, rest = spec.partition(":")
     wh = (size, size) if size else None
     if kind == "video_folder":
@@ -476,12 +477,18 @@ def _make_source(spec: str, size: int | None, fps: float | None, camera_key=None
         repo, _, root = rest.partition("@")
         cams = camera_key[0] if camera_key and len(camera_key) == 1 else camera_key
         return LeRobotSource(repo, root, size=wh, camera_key=cams)
+    if kind == "libero_hdf5":  # as the recipes' data.kind=libero_hdf5 builds it (state does not change tracks)
+        from jopat_rl.data.libero_hdf5 import LiberoHDF5Source, libero_hdf5_files
+
+        cams = camera_key[0] if camera_key and len(camera_key) == 1 else (camera_key or "agentview_rgb")
+        return LiberoHDF5Source(libero_hdf5_files(rest), camera=cams, size=wh, replay=replay, image_size=size or 224)
     if kind == "metaworld":
         from jopat_rl.data.sources import MetaWorldExpertSource
 
         task, n, steps = (rest.split(":") + ["2", "40"])[:3]
         return MetaWorldExpertSource(task, int(n), int(steps), size=wh or (224, 224))
-    raise ValueError(f"--source: expected video_folder:DIR, lerobot:REPO@ROOT or metaworld:TASK[:N[:STEPS]], got {spec!r}")
+    raise ValueError(f"--source: expected video_folder:DIR, lerobot:REPO@ROOT, libero_hdf5:DIR_OR_FILE or "
+                     f"metaworld:TASK[:N[:STEPS]], got {spec!r}")
 
 
 def make_tracker(name: str | None, *, checkpoint=None, repo_dir=None, device="cpu"):
@@ -521,7 +528,11 @@ def main(argv=None) -> dict:
     where.add_argument("--work-dir", help="the recipes' work_dir: the cache goes to the folder a recipe with the same "
                                           "data, cameras, --size, grid and tracker reads (recipe_cache_dir)")
     p.add_argument("--camera-key", nargs="+", default=None,
-                   help="lerobot: the camera key(s), as the recipe's data.camera_key (the first is tracked)")
+                   help="lerobot, libero_hdf5: the camera key(s), as the recipe's data.camera_key (the first is "
+                        "tracked)")
+    p.add_argument("--replay", action="store_true",
+                   help="libero_hdf5: replay the recorded states in LIBERO (exact simulator tracks at --size), as "
+                        "the recipe's data.replay=true")
     p.add_argument("--shard", default="0/1")
     p.add_argument("--tracker", default="default", choices=["default", "lk", "cotracker3"],
                    help="default: the source's own (Lucas-Kanade for video, simulator ground truth for Meta-World)")
@@ -543,7 +554,7 @@ def main(argv=None) -> dict:
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO)
-    src = _make_source(a.source, a.size, a.fps, a.camera_key)
+    src = _make_source(a.source, a.size, a.fps, a.camera_key, replay=a.replay)
     tracker = make_tracker(a.tracker, checkpoint=a.checkpoint, repo_dir=a.repo_dir, device=a.device)
     preset = _cli_config(a.preset, a.track_horizon)
     spec = WindowSpec.from_config(preset)
