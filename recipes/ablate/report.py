@@ -162,6 +162,8 @@ def table_text(cfg, s: dict) -> str:
     lines.append("| **Average SR** | " + " | ".join(avg) + " |")
     ci = [f"[{_pct(arms[a]['ci95'][0])}, {_pct(arms[a]['ci95'][1])}]" for a in arms] + ["" for _ in base]
     lines.append("| 95% interval | " + " | ".join(ci) + " |")
+    lines.append("| per training seed | " + " | ".join(" / ".join(_pct(v) for v in arms[a]["per_seed"]) for a in arms)
+                 + " | " * len(base) + " |")
     lines.append("| training seeds | " + " | ".join(str(len(arms[a]["seeds"])) for a in arms)
                  + " | " * len(base) + " |")
     out = ["## Success rate (%), Table 3 layout", "", *lines, ""]
