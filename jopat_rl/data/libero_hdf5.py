@@ -7,7 +7,7 @@ The layout (LIBERO's ``scripts/create_dataset.py``, read by ``libero.libero.util
     data/demo_<i>/states      float [T, D]   (MuJoCo time, qpos, qvel: sim.get_state().flatten())
     data/demo_<i>/obs/agentview_rgb, obs/eye_in_hand_rgb   uint8 [T, H, W, 3]
     data/demo_<i>/obs/ee_states [T, 6] (eef position, axis-angle), obs/gripper_states [T, 2], obs/joint_states
-    data/demo_<i>/robot_states  float [T, 9]   (gripper qpos, eef position, eef quaternion xyzw; regenerated files)
+    data/demo_<i>/robot_states  float [T, 9]   (gripper qpos, eef position, eef quaternion xyzw), when present
     data/demo_<i>             attrs: num_samples, model_file (the scene's MuJoCo XML, robosuite's ``model.xml``)
 
 ``model_file`` matters for replay: LIBERO's fixtures (cabinets, stoves, ...) have no joints, so their

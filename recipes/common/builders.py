@@ -409,10 +409,10 @@ def _check_libero_hdf5_model(src, model_cfg: JOPATConfig, action_dim: int | None
                                 f"model.action_dim null to take it from the data")
     _check_num_views(model_cfg, src.camera_keys)
     if model_cfg.state_dim != src.state_dim:
-        hint = ("+data.state=true (the env's 9-d eef position, quaternion and gripper)" if not src.state
-                else f"+model.state_dim={src.state_dim}")
+        hint = ("+data.state=true (the env's 9-d eef position, quaternion and gripper), or +model.state_dim=0"
+                if not src.state else f"+model.state_dim={src.state_dim}")
         raise RecipeConfigError(f"model.state_dim={model_cfg.state_dim}, but the LIBERO data gives "
-                                f"{src.state_dim}-d states: pass {hint}, or +model.state_dim={src.state_dim}")
+                                f"{src.state_dim}-d states: pass {hint}")
     return found
 
 
@@ -509,6 +509,8 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
     store = FrameStore(frames, scratch_dir=scratch / "frames")
     samples = samples_from_source(src, TrackCache(cache), store, spec, action_dim=action_dim, action_free=action_free,
                                   task_index=task_index)
+    if hasattr(src, "close"):  # a LIBERO replay env, no longer needed once the frames are stored
+        src.close()
     rb = window_buffer(samples, store, scratch / "rb", batch_size=batch_size)
     actions = None if action_free else samples["action_chunk"].reshape(-1, action_dim)
     info = {"kind": kind, "windows": int(samples.batch_size[0]), "frames": frames, "action_dim": int(action_dim),
