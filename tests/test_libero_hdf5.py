@@ -626,3 +626,26 @@ def test_track_cache_command_fills_the_folder_the_libero_hdf5_recipe_reads(tmp_p
         track_cache.extract_tracks = real
     assert calls and calls[0]["computed"] == 0 and calls[0]["cached"] == 2, calls
     assert [str(f) for f in (work / "tracks").iterdir()] == [printed]
+
+
+@pytest.mark.slow
+@needs_h5py
+def test_libero_hdf5_recipe_data_with_replay_uses_exact_simulator_tracks(libero_file, tmp_path, one_thread):
+    """``data.replay=true``: the recipe's data re-renders the demo at the model's size and caches the
+    simulator's ground-truth tracks (its cache key names that tracker and the replay)."""
+    import json
+
+    from jopat_rl import JOPATConfig
+    from jopat_rl import keys as K
+    from recipes.common.builders import make_folder_data
+
+    _, path, demo = libero_file
+    data = make_folder_data("libero_hdf5", {"files": str(path), "replay": True, "state": True},
+                            JOPATConfig.tiny(state_dim=9), tmp_path / "work", 2, action_free=False, progress=False)
+    (folder,) = (tmp_path / "work" / "tracks").iterdir()
+    key = json.loads((folder / "cache_key.json").read_text())
+    assert key["source"]["replay"] is True and key["source"]["image_size"] == 64
+    assert key["tracker"]["class"].endswith(".SimGroundTruthTracker"), key["tracker"]
+    b = data.demo.sample()
+    assert b[K.PIXELS_HISTORY].shape[-2:] == (64, 64) and b[K.STATE].shape == (2, 9)
+    assert data.info["windows"] > 0 and data.info["state_dim"] == 9
