@@ -590,7 +590,8 @@ def test_libero_hdf5_data_refuses_a_model_that_disagrees_with_the_files(tmp_path
         ({"files": str(path)}, JOPATConfig.tiny(state_dim=9), None, r"model.state_dim=9, but the LIBERO data gives "
                                                                     r"0-d states: pass \+data.state=true"),
         ({"files": str(path)}, JOPATConfig.tiny(), 4, r"model.action_dim=4, but the LIBERO files have 7-d actions"),
-        ({"files": str(tmp_path / "none")}, JOPATConfig.tiny(), None, r"LIBERO demo file or folder .*none does not exist"),
+        ({"files": str(tmp_path / "none")}, JOPATConfig.tiny(), None,
+         r"LIBERO demo file or folder .*none does not exist"),
     ]
     for d, model_cfg, action_dim, match in cases:
         with pytest.raises((RecipeConfigError, FileNotFoundError), match=match):

@@ -270,8 +270,8 @@ def make_policy(model, seed: int = 0, return_predictions: bool = False, precisio
     return make_jopat_policy(model.eval(), return_predictions=return_predictions, seed=seed, precision=precision)
 
 
-def evaluate_baselines(task: str, seeds: Sequence[int], episodes: int, max_steps: int, random_episodes: int | None = None,
-                       specs=None, num_workers: int = 1):
+def evaluate_baselines(task: str, seeds: Sequence[int], episodes: int, max_steps: int,
+                       random_episodes: int | None = None, specs=None, num_workers: int = 1):
     """The scripted expert and a uniform-random policy on the same held-out seeds (state-only env).
 
     With ``specs`` (the :class:`~jopat_rl.evaluation.parallel.EpisodeSpec` list a policy was evaluated on by
