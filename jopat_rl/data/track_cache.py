@@ -83,8 +83,7 @@ from jopat_rl.tracks.base import tracker_cache_key
 from jopat_rl.tracks.grid import query_grid
 
 __all__ = ["TrackCache", "extract_tracks", "merge_caches", "parse_shard", "main", "CacheKeyMismatchError",
-           "make_tracker",
-           "track_cache_key", "recipe_source_name", "source_fingerprint", "key_digest", "CACHE_KEY_FILE"]
+           "make_tracker", "track_cache_key", "recipe_source_name", "source_fingerprint", "key_digest", "CACHE_KEY_FILE"]
 
 CACHE_KEY_FILE = "cache_key.json"
 KEY_VERSION = 2  # bump when the entry layout or the meaning of a key field changes
