@@ -494,6 +494,12 @@ def test_state_and_two_cameras_come_out_in_the_env_layout(tmp_path):
     ep_old = LiberoHDF5Source(write_libero_hdf5(tmp_path / "b.hdf5", [old], **info), state=True).load(0)
     torch.testing.assert_close(ep_old.data["state"], torch.from_numpy(want), atol=1e-6, rtol=0)
     assert "state" not in LiberoHDF5Source(tmp_path / "a.hdf5").load(0).data.keys()
+    # demos_per_task keeps each file's first demos, in demo-number order
+    three = write_libero_hdf5(tmp_path / "three.hdf5", [_demo(3 + i, i) for i in range(3)], **info)
+    two = LiberoHDF5Source([three, tmp_path / "a.hdf5"], demos_per_task=1)
+    assert two.index == [(0, "demo_0"), (1, "demo_0")] and two.load(0).data["action"].shape[0] == 3
+    with pytest.raises(ValueError, match=r"demos_per_task=2: these files have fewer demos: \{'.*a.hdf5': 1\}"):
+        LiberoHDF5Source([three, tmp_path / "a.hdf5"], demos_per_task=2)
     # bad input names the key
     bare = write_libero_hdf5(tmp_path / "c.hdf5", [_demo(4, 2)], **info)
     with pytest.raises(DataError, match=r"state=True needs robot_states or obs/ee_states \+ obs/gripper_states; "

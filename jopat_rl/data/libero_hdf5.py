@@ -363,6 +363,8 @@ class LiberoHDF5Source:
         env: a LIBERO env (:func:`~jopat_rl.envs.libero.make_libero_env`) of the files' task to replay in,
             in place of building one (then all files must be of its task; it is not closed here).
         state: load the proprioception as ``state`` ``[T, 9]``, in the env's layout (module docstring).
+        demos_per_task: keep the first ``n`` demos (in demo-number order) of every file, the paper's 10/25/50
+            demos per task; a file with fewer is an error naming it.
 
     ``Episode.info`` holds ``task`` (the language instruction) and ``file``; :meth:`tasks` lists the
     language of every file, for ``JOPATConfig.task_names``; :meth:`task_index_map` maps episodes onto them.
@@ -370,7 +372,8 @@ class LiberoHDF5Source:
 
     def __init__(self, paths: str | os.PathLike | Sequence[str | os.PathLike], camera: str = "agentview_rgb",
                  size: tuple[int, int] | None = None, replay: bool = False, image_size: int = 224,
-                 task_suite: str | None = None, task_id: int | None = None, env=None, state: bool = False):
+                 task_suite: str | None = None, task_id: int | None = None, env=None, state: bool = False,
+                 demos_per_task: int | None = None):
         paths = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
         if not paths:
             raise ValueError("LiberoHDF5Source: paths is empty")
@@ -381,7 +384,13 @@ class LiberoHDF5Source:
             raise ValueError(f"LiberoHDF5Source: replay=True renders one camera; got camera={cams} (read the stored "
                              "frames of several cameras with replay=False)")
         self.files = [read_libero_hdf5(p) for p in paths]
-        self.index = [(fi, d) for fi, f in enumerate(self.files) for d in f.demos]
+        if demos_per_task is not None:
+            if isinstance(demos_per_task, bool) or not isinstance(demos_per_task, int) or demos_per_task < 1:
+                raise ValueError(f"demos_per_task: expected an integer >= 1, got {demos_per_task!r}")
+            short = {str(f.path): len(f.demos) for f in self.files if len(f.demos) < demos_per_task}
+            if short:
+                raise ValueError(f"demos_per_task={demos_per_task}: these files have fewer demos: {short}")
+        self.index = [(fi, d) for fi, f in enumerate(self.files) for d in f.demos[:demos_per_task]]
         self.camera_keys = cams
         self.camera, self.size, self.replay, self.image_size = cams[0], size, bool(replay), int(image_size)
         self.state = bool(state)

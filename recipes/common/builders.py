@@ -438,9 +438,9 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
 
     LIBERO demo files (``kind="libero_hdf5"``, :class:`~jopat_rl.data.libero_hdf5.LiberoHDF5Source`): ``files``
     (a suite folder, a file or a list), ``camera_key`` (``agentview_rgb`` by default, or a list with
-    ``eye_in_hand_rgb``), ``state`` (the env's 9-d proprioception) and ``replay`` (re-render the recorded
-    states in LIBERO: frames at the model's size and exact ground-truth tracks). Tasks as for LeRobot, from
-    each file's language instruction."""
+    ``eye_in_hand_rgb``), ``state`` (the env's 9-d proprioception), ``replay`` (re-render the recorded
+    states in LIBERO: frames at the model's size and exact ground-truth tracks) and ``demos_per_task`` (the
+    first ``n`` demos of each file). Tasks as for LeRobot, from each file's language instruction."""
     from jopat_rl.data.buffers import FrameStore, samples_from_source, window_buffer
     from jopat_rl.data.sources import LeRobotSource, VideoFolderSource
     from jopat_rl.data.track_cache import TrackCache, extract_tracks, recipe_source_name
@@ -465,7 +465,7 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
         files = libero_hdf5_files(d["files"])
         src = LiberoHDF5Source(files, camera=d.get("camera_key") or "agentview_rgb", size=size,
                                replay=bool(d.get("replay", False)), image_size=model_cfg.image_size,
-                               state=bool(d.get("state", False)))
+                               state=bool(d.get("state", False)), demos_per_task=d.get("demos_per_task"))
         name = recipe_source_name(kind, d["files"] if isinstance(d["files"], str) else files[0])
         action_dim = _check_libero_hdf5_model(src, model_cfg, action_dim)
         task_names = list(model_cfg.task_names) if model_cfg.task_conditioning != "none" else (

@@ -125,7 +125,7 @@ DATA_OPTIONS = {
     "video_folder": ("folder", "fps", *TRACKER_OPTIONS),
     "lerobot": ("repo_id", "root", "camera_key", "action_key", "state_key", "tasks", "demos_per_task",
                 *TRACKER_OPTIONS),
-    "libero_hdf5": ("files", "camera_key", "state", "replay", *TRACKER_OPTIONS),
+    "libero_hdf5": ("files", "camera_key", "state", "replay", "demos_per_task", *TRACKER_OPTIONS),
 }
 LATENT_CACHE = (True, False, "auto")
 
@@ -180,6 +180,8 @@ def _check_libero_hdf5(c) -> None:
         v = c.get(f"data.{key}", None)
         if v is not None and not isinstance(v, bool):
             c.add(f"data.{key}: expected true or false, got {v!r}")
+    if c.get("data.demos_per_task", None) is not None:
+        c.integer("data.demos_per_task", 1)
 
 
 def check_data(c, need_demos: bool = True, need_video: bool = False) -> None:
