@@ -204,21 +204,49 @@ def budget_text(cfg) -> str:
 
 
 def plot(cfg, s: dict, path: Path) -> Path | None:
+    """Left: each arm's success with its 95% interval, one dot per training seed, the baselines as lines.
+    Right: the paired difference of the reference arm against each other arm, with its 95% interval and
+    the smallest difference the run could detect (80% power) as a shaded band around zero."""
     if not s["arms"]:
         return None
-    fig, ax = _subplots(1, 1, (1.4 * len(s["arms"]) + 2, 3.5))
+    diffs = s["differences"]
+    fig, axes = _subplots(1, 2, (1.4 * len(s["arms"]) + 7, 3.8), gridspec_kw={"width_ratios": [3, 2]})
+    ax = axes[0]
     names = list(s["arms"])
     means = [100 * s["arms"][a]["mean"] for a in names]
     lo = [m - 100 * s["arms"][a]["ci95"][0] for m, a in zip(means, names)]
     hi = [100 * s["arms"][a]["ci95"][1] - m for m, a in zip(means, names)]
-    ax.bar(range(len(names)), means, yerr=[lo, hi], capsize=4, color="tab:blue")
+    ax.bar(range(len(names)), means, yerr=[lo, hi], capsize=4, color="tab:blue", alpha=0.8)
+    for i, a in enumerate(names):
+        seeds = [100 * v for v in s["arms"][a]["per_seed"]]
+        ax.plot([i] * len(seeds), seeds, "o", color="black", ms=3, label="training seed" if i == 0 else None)
     for b, v in s["baselines"].items():
         ax.axhline(100 * v["mean"], ls="--", lw=1, color="grey")
         ax.text(len(names) - 0.5, 100 * v["mean"], b, va="bottom", ha="right", fontsize=8)
     ax.set_xticks(range(len(names)), names, rotation=20)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 100)
-    ax.set_title(f"{len(utils.tasks(cfg))} Meta-World tasks, {cfg.eval.episodes} episodes each; 95% bootstrap CI")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title(f"{len(utils.tasks(cfg))} Meta-World tasks, {cfg.eval.episodes} episodes each; 95% bootstrap CI",
+                 fontsize=10)
+    ax = axes[1]
+    if diffs:
+        arms = list(diffs)
+        y = list(range(len(arms)))[::-1]
+        d = [100 * diffs[a]["difference"] for a in arms]
+        err = [[v - 100 * diffs[a]["low"] for v, a in zip(d, arms)], [100 * diffs[a]["high"] - v for v, a in zip(d, arms)]]
+        for yi, a in zip(y, arms):
+            m = 100 * diffs[a]["detectable"]
+            ax.fill_betweenx([yi - 0.3, yi + 0.3], -m, m, color="tab:orange", alpha=0.2, lw=0,
+                             label="detectable (80% power)" if yi == y[0] else None)
+        ax.errorbar(d, y, xerr=err, fmt="o", color="black", capsize=4, label="difference, 95% CI")
+        ax.axvline(0, color="grey", lw=1)
+        ax.set_yticks(y, [f"{a} ({len(diffs[a]['seeds'])} seeds)" for a in arms], fontsize=8)
+        ax.set_xlabel(f"{s['reference']} minus arm (percentage points)")
+        ax.legend(loc="lower right", fontsize=7)
+        ax.set_title(f"paired difference of {s['reference']}", fontsize=10)
+    else:
+        ax.set_axis_off()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     return path
