@@ -90,6 +90,9 @@ def test_bad_files_name_the_key(tmp_path):
         LiberoHDF5Source(q, camera="wrist_rgb").load(0)
     with pytest.raises(FileNotFoundError, match="does not exist"):
         read_libero_hdf5(tmp_path / "none.hdf5")
+    empty = write_libero_hdf5(tmp_path / "empty.hdf5", [], problem_info={"language_instruction": "x"}, env_args={})
+    with pytest.raises(DataError, match=r"LIBERO demo files without a data/demo_<i> group: \[.*empty.hdf5'\]"):
+        LiberoHDF5Source(empty)
 
 
 # -- mirrored images (LIBERO's convention) on a small MuJoCo scene ------------------------------------

@@ -391,6 +391,9 @@ class LiberoHDF5Source:
             if short:
                 raise ValueError(f"demos_per_task={demos_per_task}: these files have fewer demos: {short}")
         self.index = [(fi, d) for fi, f in enumerate(self.files) for d in f.demos[:demos_per_task]]
+        empty = [str(f.path) for f in self.files if not f.demos]
+        if empty:
+            raise DataError(f"LIBERO demo files without a data/demo_<i> group: {empty}")
         self.camera_keys = cams
         self.camera, self.size, self.replay, self.image_size = cams[0], size, bool(replay), int(image_size)
         self.state = bool(state)
