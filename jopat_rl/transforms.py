@@ -43,8 +43,8 @@ from torchrl.envs import (
 
 from jopat_rl.keys import PIXELS, PIXELS_HISTORY, TASK_INDEX, VIEWS
 
-__all__ = ["frame_history", "make_policy_transforms", "with_policy_transforms", "TaskIndex", "task_transforms",
-           "ViewCheck", "check_num_views", "history_keys"]
+__all__ = ["frame_history", "make_policy_transforms", "with_policy_transforms", "attach_policy_transforms", "TaskIndex",
+           "task_transforms", "ViewCheck", "check_num_views", "history_keys"]
 
 
 _FRAME_TMP = "_jopat_frame"
@@ -212,6 +212,31 @@ def make_policy_transforms(history=2, pixels_key=PIXELS, out_key=PIXELS_HISTORY,
     A ``JOPATConfig`` with ``num_views = V > 1`` stacks the env's ``"views"`` (``[T, V, 3, H, W]``), and
     :class:`ViewCheck` refuses an env with another number of cameras."""
     return Compose(InitTracker(), *_view_transforms(history, pixels_key, out_key), *task_transforms(history, task))
+
+
+def attach_policy_transforms(env: EnvBase, config=None, frame_history: int = 0) -> EnvBase:
+    """The env builders' last step (:func:`~jopat_rl.envs.metaworld.make_metaworld_env`,
+    :func:`~jopat_rl.envs.libero.make_libero_env`): the policy transforms of ``config`` (a ``JOPATConfig``: its
+    cameras, and a ``frame_history``-frame history that must be its ``obs_history``) or of a bare
+    ``frame_history``; ``config`` with ``frame_history=0`` adds only its :class:`ViewCheck`. The observation spec
+    is read here, so a wrong camera count is refused now, before any episode; on that error (or a
+    ``frame_history`` other than ``config.obs_history``) the env is closed. Neither given: ``env`` unchanged."""
+    if config is None and not frame_history:
+        return env
+    try:
+        if config is not None and frame_history and int(frame_history) != config.obs_history:
+            raise ValueError(f"frame_history={frame_history} but the model's obs_history is {config.obs_history}")
+        if frame_history:
+            env = with_policy_transforms(env, config if config is not None else frame_history)
+        else:
+            if not isinstance(env, TransformedEnv):
+                env = TransformedEnv(env)
+            env.append_transform(ViewCheck(_num_views(config)))
+        env.observation_spec  # noqa: B018 - runs the ViewCheck now
+    except ValueError:
+        env.close()
+        raise
+    return env
 
 
 def with_policy_transforms(env: EnvBase, history=2, pixels_key=PIXELS, out_key=PIXELS_HISTORY,

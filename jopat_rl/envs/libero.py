@@ -207,19 +207,11 @@ def make_libero_env(task_suite: str = "libero_spatial", task_id: int = 0, *, ima
             InitTracker(),
         ),
     )
-    from jopat_rl.transforms import ViewCheck, with_policy_transforms
+    from jopat_rl.transforms import attach_policy_transforms
 
-    if config is not None and frame_history and int(frame_history) not in (2, config.obs_history):
-        raise ValueError(f"frame_history={frame_history} but the model's obs_history is {config.obs_history}")
-    try:
-        if frame_history:
-            env = with_policy_transforms(env, config if config is not None else frame_history)
-        elif config is not None:
-            env.append_transform(ViewCheck(getattr(config, "num_views", 1)))
-        env.observation_spec  # noqa: B018 - runs the ViewCheck now, before any episode
-    except ValueError:
-        env.close()
-        raise
+    # frame_history=2, the default, means "the model's history" when there is a model
+    history = config.obs_history if config is not None and frame_history == 2 else frame_history
+    env = attach_policy_transforms(env, config, history)
     if config is not None and getattr(config, "task_conditioning", "none") != "none":
         from jopat_rl.transforms import task_transforms
 

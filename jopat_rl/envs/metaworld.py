@@ -332,16 +332,8 @@ def make_metaworld_env(
         cams = kwargs.get("cameras")
         check_num_views(config, [cams] if isinstance(cams, str) else list(cams or [camera]))
     env: EnvBase = MetaWorldEnv(task=task, seed=seed, camera=camera, image_size=image_size, **kwargs)
-    if frame_history or config is not None:
-        from jopat_rl.transforms import with_policy_transforms
+    from jopat_rl.transforms import attach_policy_transforms
 
-        history = config if config is not None else frame_history
-        if config is not None and frame_history and int(frame_history) != config.obs_history:
-            raise ValueError(f"frame_history={frame_history} but the model's obs_history is {config.obs_history}")
-        try:
-            env = with_policy_transforms(env, history)
-            env.observation_spec  # noqa: B018 - runs the ViewCheck now, before any episode
-        except ValueError:
-            env.close()
-            raise
-    return env
+    # no frame_history with a model: the model's own history
+    history = frame_history or (config.obs_history if config is not None else 0)
+    return attach_policy_transforms(env, config, history)
