@@ -101,6 +101,16 @@ def test_view_count_mismatch_is_refused(two_view, one_thread):
                          make_policy_transforms(cfg.replace(num_views=1)))
     with pytest.raises(ValueError, match=r"num_views=1 .*\['corner', 'gripperPOV'\]"):
         env.reset()
+    # a frame history other than the model's is refused too, and the env it was found on is closed
+    closed = []
+    real_close = MetaWorldEnv.close
+    try:
+        MetaWorldEnv.close = lambda self, *a, **kw: closed.append(self) or real_close(self, *a, **kw)
+        with pytest.raises(ValueError, match=r"frame_history=3 but the model's obs_history is 2"):
+            make_metaworld_env("reach-v3", image_size=64, cameras=CAMS, config=cfg, frame_history=3)
+    finally:
+        MetaWorldEnv.close = real_close
+    assert closed
 
 
 def test_evaluate_recipe_factory_serves_a_two_view_model(two_view, one_thread):
