@@ -416,6 +416,23 @@ def _check_libero_hdf5_model(src, model_cfg: JOPATConfig, action_dim: int | None
     return found
 
 
+def _task_index(src, model_cfg: JOPATConfig, data_tasks: list[str]):
+    """``(task_names, {episode: task_index})`` of a multi-task source, else ``(None, None)``. Every window of
+    multi-task data carries its task_index: in ``model.task_names`` when the model names them, else in the
+    data's own task order (``data_tasks``, distinct), which ``info["task_names"]`` reports so that the stage
+    turns the learned task embedding on (``stages.resolve_task_conditioning``)."""
+    from recipes.common.recipe_config import RecipeConfigError
+
+    names = list(model_cfg.task_names) if model_cfg.task_conditioning != "none" else (
+        data_tasks if len(data_tasks) > 1 else None)
+    if not names:
+        return None, None
+    try:
+        return names, src.task_index_map(names)
+    except ValueError as err:
+        raise RecipeConfigError(str(err)) from err
+
+
 def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch_size: int, action_free: bool,
                      progress: bool = True, action_dim: int | None = None) -> MetaWorldData:
     """Buffers from a folder of videos (``kind="video_folder"``, always action-free) or a local LeRobot v3
@@ -468,29 +485,14 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
                                state=bool(d.get("state", False)), demos_per_task=d.get("demos_per_task"))
         name = recipe_source_name(kind, d["files"] if isinstance(d["files"], str) else files[0])
         action_dim = _check_libero_hdf5_model(src, model_cfg, action_dim)
-        task_names = list(model_cfg.task_names) if model_cfg.task_conditioning != "none" else (
-            list(dict.fromkeys(src.tasks())) if len(set(src.tasks())) > 1 else None)
-        if task_names:
-            try:
-                task_index = src.task_index_map(task_names)
-            except ValueError as err:
-                raise RecipeConfigError(str(err)) from err
+        task_names, task_index = _task_index(src, model_cfg, list(dict.fromkeys(src.tasks())))
     else:
         src = LeRobotSource(d["repo_id"], d["root"], camera_key=d.get("camera_key"), size=size,
                             action_key=d.get("action_key", "action"), state_key=d.get("state_key"),
                             tasks=d.get("tasks"), demos_per_task=d.get("demos_per_task"))
         name = recipe_source_name(kind, d["repo_id"])
         action_dim = _check_lerobot_model(src, d, model_cfg, action_dim)
-        # Every window of multi-task data carries its task_index: in model.task_names when the model names
-        # them, else in the dataset's own task order, which info["task_names"] reports so that the stage
-        # turns the learned task embedding on (stages.resolve_task_conditioning).
-        task_names = list(model_cfg.task_names) if model_cfg.task_conditioning != "none" else (
-            list(src.tasks) if len(src.tasks) > 1 else None)
-        if task_names:
-            try:
-                task_index = src.task_index_map(task_names)
-            except ValueError as err:
-                raise RecipeConfigError(str(err)) from err
+        task_names, task_index = _task_index(src, model_cfg, list(src.tasks))
     # tracks are keyed by content (dataset root + fingerprint, camera(s), tracker + parameters, grid, size,
     # window spec): another key gets its own folder, and extract_tracks re-checks the key stored inside
     from jopat_rl.data.track_cache import make_tracker, recipe_cache_dir, track_cache_key
