@@ -6,13 +6,18 @@
 # Resumable: training resumes from its checkpoints and every evaluated chunk of episodes is written
 # atomically, so the same command continues a killed run. Several processes running the same command
 # share the work: each (arm, seed) is claimed with a lock file.
+# Shared groups (recipes/conf): common, data/metaworld, pretrain/tiny, finetune/tiny.
+defaults:
+  - common
+  - data: metaworld
+  - pretrain: tiny
+  - finetune: tiny
+  - _self_
 run_dir: runs/ablate
-device: auto                  # auto (CUDA when available, else CPU) | cpu | cuda | cuda:N; torchrun: cuda:LOCAL_RANK
 work_dir: runs/cache
 seed: 0                       # unused: each arm trains once per entry of `seeds`
 seeds: [0, 1, 2]              # training seeds
 logger: none
-num_threads: 1
 progress: false
 
 # name -> JOPAT variant, and whether it is pretrained on the action-free videos before finetuning.
@@ -43,48 +48,17 @@ data:
   num_demos: 5                # per task
   video_tasks: [button-press-v3, drawer-open-v3, window-open-v3, door-close-v3, coffee-button-v3, faucet-open-v3]
   videos_per_task: 6          # action-free, for joint_pretrained
-  steps: 100
-  camera: corner
-  noise: 0.0
   seed: 0                     # demo layouts: MT1(task, seed=0); evaluation uses other seeds
 
 pretrain:
   steps: 300
-  batch_size: 16              # global: split over processes x grad_accumulation
-  lr: 1.0e-3
-  weight_decay: 1.0e-6
-  betas: [0.9, 0.999]
-  schedule: constant
-  warmup_steps: 50
-  min_lr_ratio: 0.0
-  grad_clip: 1.0
-  ema_decay: 0.999
-  log_every: 10
   ckpt_every: 100
   keep_last: 1
-  precision: fp32             # fp32 | bf16 | auto (bf16 where native: ~1.3x on an AMX CPU, docs/performance.md)
-  adamw_impl: fused           # fused | foreach | for_loop (the last two: bitwise the loop of a8a419c)
-  compile: false              # torch.compile the DiT while training: faster steps after ~4 s (warm cache) to ~70 s of compiling
 
 finetune:
   steps: 800
-  batch_size: 16              # global: split over processes x grad_accumulation
-  demo_fraction: 1.0
-  use_ema: true
-  lr: 1.0e-3
-  weight_decay: 1.0e-6
-  betas: [0.9, 0.999]
-  schedule: cosine
-  warmup_steps: 50
-  min_lr_ratio: 0.05
-  grad_clip: 1.0
-  ema_decay: 0.995
-  log_every: 10
   ckpt_every: 100
   keep_last: 1
-  precision: fp32             # fp32 | bf16 | auto (bf16 where native: ~1.3x on an AMX CPU, docs/performance.md)
-  adamw_impl: fused           # fused | foreach | for_loop (the last two: bitwise the loop of a8a419c)
-  compile: false              # torch.compile the DiT while training: faster steps after ~4 s (warm cache) to ~70 s of compiling
 
 eval:
   episodes: 30                # per task, training seed and arm (at most 50)
@@ -97,10 +71,3 @@ eval:
 bootstrap:
   resamples: 10000
   seed: 0
-
-hydra:
-  run:
-    dir: ${run_dir}
-  output_subdir: .hydra
-  job:
-    chdir: false

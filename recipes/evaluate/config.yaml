@@ -2,11 +2,10 @@
 #   python -m recipes.evaluate.main checkpoint=runs/quickstart/finetune/model_ema.pt
 #   python -m recipes.evaluate.main --config-name=libero checkpoint=... eval.num_workers=15  # the LIBERO protocol
 # Every finished episode is appended to run_dir/episodes.jsonl; rerunning the same command resumes.
+defaults:
+  - common                    # recipes/conf/common.yaml: device, seed, logger, num_threads
+  - _self_
 run_dir: runs/evaluate
-device: auto                  # auto (CUDA when available, else CPU) | cpu | cuda | cuda:N; torchrun: cuda:LOCAL_RANK
-seed: 0
-logger: csv
-num_threads: 1
 checkpoint: ???               # model_ema/ (save_pretrained), model_ema.pt (JOPATWorldModel.save) or checkpoints/ckpt_*.pt
 use_ema: true
 model:
@@ -27,10 +26,3 @@ eval:
   baselines: true             # metaworld: the scripted expert on the first baseline_episodes of the same episodes (paired), random on the same seeds
   baseline_episodes: 10
   video: false
-
-hydra:
-  run:
-    dir: ${run_dir}
-  output_subdir: .hydra
-  job:
-    chdir: false
