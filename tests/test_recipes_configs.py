@@ -52,3 +52,29 @@ def test_every_recipe_writes_into_its_run_dir(recipe):
         cfg = compose(config_name="config", overrides=["run_dir=/tmp/somewhere"], return_hydra_config=True)
     assert cfg.hydra.run.dir == "/tmp/somewhere"
     assert cfg.hydra.output_subdir == ".hydra" and cfg.hydra.job.chdir is False
+
+
+def test_ood_eval_config_is_the_argparse_one_plus_run_dir_and_select():
+    before = next(c for c in BEFORE["cases"] if c["recipe"] == "ood_eval")["resolved"]
+    now = _compose("ood_eval", "config", [])
+    assert now.pop("run_dir") == "runs/ood_eval" and now.pop("select") == []
+    assert now == before
+
+
+def test_ood_eval_argparse_flags_become_hydra_overrides():
+    """The documented argparse command lines give the run the argparse recipe made of them."""
+    from recipes.ood_eval.main import legacy_overrides, plan
+
+    argv = ["--config", str(ROOT / "recipes/ood_eval/config.yaml"), "--out", "runs/o", "--tasks", "reach-v3",
+            "push-v3", "--episodes", "5", "--seeds", "100", "101", "--max-steps", "16", "--variants", "clean",
+            "occluder", "blur=camera_jitter", "--policies", "jopat=runs/qs/finetune/ckpt_00000003.pt", "expert=expert"]
+    overrides = legacy_overrides(argv)
+    assert overrides[:2] == [f"--config-path={ROOT / 'recipes/ood_eval'}", "--config-name=config"]
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "ood_eval"), version_base=None):
+        cfg = compose(config_name="config", overrides=overrides[2:])
+    assert cfg.run_dir == "runs/o"
+    before = next(c for c in BEFORE["cases"] if c["recipe"] == "ood_eval")["resolved"]
+    expected = {**before, "tasks": ["reach-v3", "push-v3"], "episodes": 5, "seeds": [100, 101], "max_steps": 16,
+                "variants": {"clean": "none", "occluder": "occluder", "blur": "camera_jitter"},
+                "policies": {"jopat": "runs/qs/finetune/ckpt_00000003.pt", "expert": "expert"}}
+    assert plan(cfg) == expected and list(plan(cfg)["variants"]) == ["clean", "occluder", "blur"]

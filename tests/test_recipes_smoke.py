@@ -78,9 +78,10 @@ def test_ood_eval_recipe_on_the_quickstart_training_checkpoint(quickstart_run):
     tmp, _ = quickstart_run
     ckpt = sorted((tmp / "run" / "finetune" / "checkpoints").glob("ckpt_*.pt"))[-1]
     out = tmp / "ood"
-    results = main.main(["--out", str(out), "--tasks", "button-press-topdown-v3", "--episodes", "1",
-                         "--max-steps", "16", "--variants", "clean", "occluder", "camera_jitter",
-                         "--policies", f"jopat={ckpt}", "expert=expert"])
+    overrides = main.legacy_overrides(["--out", str(out), "--tasks", "button-press-topdown-v3", "--episodes", "1",
+                                       "--max-steps", "16", "--variants", "clean", "occluder", "camera_jitter",
+                                       "--policies", f"jopat={ckpt}", "expert=expert"])
+    results = main.run(_cfg("ood_eval", overrides, name="config"))
     assert set(results) == {"jopat", "expert"}
     for policy in results.values():
         assert set(policy) == {"clean", "occluder", "camera_jitter"}
@@ -89,6 +90,7 @@ def test_ood_eval_recipe_on_the_quickstart_training_checkpoint(quickstart_run):
     table = (out / "table.md").read_text()
     assert "| Task | clean | occluder | camera_jitter |" in table and "| Avg. |" in table
     assert "### Variant `occluder`" in table and "| Task | jopat | expert |" in table
+    assert (out / "results.json").is_file() and "occluder" in (out / "config.yaml").read_text()
 
 
 @pytest.mark.slow

@@ -1,12 +1,27 @@
-"""The paper's Table-1 layout: success rates per LIBERO suite, one row per method."""
+"""Markdown tables: the one writer every report uses (:func:`markdown_table`), and the paper's Table-1
+layout on it (:func:`suite_table`, success rates per LIBERO suite, one row per method)."""
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from typing import Iterable, Mapping, Sequence
 
-__all__ = ["TABLE1_COLUMNS", "suite_table"]
+__all__ = ["TABLE1_COLUMNS", "markdown_table", "suite_table"]
 
 TABLE1_COLUMNS = ("Spatial", "Object", "Goal", "Long")
+
+
+def markdown_table(header: Sequence[str], rows: Iterable[Sequence[object]], left: int = 1) -> str:
+    """A Markdown table: ``header``, then one line per row of cells (each written with ``str``); the first
+    ``left`` columns are left-aligned (names), the others right-aligned (numbers).
+
+    >>> print(markdown_table(["Task", "SR"], [["reach", "0.90"], ["push", "0.50"]]))
+    | Task | SR |
+    |---|---:|
+    | reach | 0.90 |
+    | push | 0.50 |
+    """
+    sep = "|" + "---|" * left + "---:|" * (len(header) - left)
+    return "\n".join(["| " + " | ".join(header) + " |", sep, *("| " + " | ".join(map(str, r)) + " |" for r in rows)])
 
 
 def suite_table(rows: Mapping[str, Mapping[str, float]], columns: Sequence[str] = TABLE1_COLUMNS) -> str:
@@ -20,17 +35,9 @@ def suite_table(rows: Mapping[str, Mapping[str, float]], columns: Sequence[str] 
     |---|---:|---:|---:|---:|---:|
     | JOPAT | 90.0 | 80.0 | 70.0 | 60.0 | 75.0 |
     """
-    header = "| Method | " + " | ".join(f"{c} SR" for c in columns) + " | Average SR |"
-    sep = "|---|" + "---:|" * (len(columns) + 1)
-    lines = [header, sep]
+    body = []
     for method, rates in rows.items():
-        cells, present = [], []
-        for c in columns:
-            if c in rates and rates[c] == rates[c]:
-                cells.append(f"{100 * rates[c]:.1f}")
-                present.append(rates[c])
-            else:
-                cells.append("-")
-        avg = f"{100 * sum(present) / len(present):.1f}" if present else "-"
-        lines.append(f"| {method} | " + " | ".join(cells) + f" | {avg} |")
-    return "\n".join(lines)
+        present = [rates[c] for c in columns if c in rates and rates[c] == rates[c]]
+        cells = [f"{100 * rates[c]:.1f}" if c in rates and rates[c] == rates[c] else "-" for c in columns]
+        body.append([method, *cells, f"{100 * sum(present) / len(present):.1f}" if present else "-"])
+    return markdown_table(["Method", *(f"{c} SR" for c in columns), "Average SR"], body)

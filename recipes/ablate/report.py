@@ -150,38 +150,36 @@ def summarise(cfg, run_dir: Path) -> dict:
             "counts": episode_counts(cfg, run_dir)}
 
 
+def _success_rows(tasks: list[str], arms: dict, base: dict) -> list[list[str]]:
+    """The Table-3 rows: per task, the average, its interval, per training seed, the seed count."""
+    blank = [""] * len(base)
+    rows = [[t, *(_pct(arms[a]["per_task"][i]) for a in arms), *(_pct(base[b]["per_task"][i]) for b in base)]
+            for i, t in enumerate(tasks)]
+    rows.append(["**Average SR**", *(f"**{_pct(arms[a]['mean'])}**" for a in arms),
+                 *(f"**{_pct(base[b]['mean'])}**" for b in base)])
+    rows.append(["95% interval", *(f"[{_pct(arms[a]['ci95'][0])}, {_pct(arms[a]['ci95'][1])}]" for a in arms), *blank])
+    rows.append(["per training seed", *(" / ".join(_pct(v) for v in arms[a]["per_seed"]) for a in arms), *blank])
+    rows.append(["training seeds", *(str(len(arms[a]["seeds"])) for a in arms), *blank])
+    return rows
+
+
 def table_text(cfg, s: dict) -> str:
+    from jopat_rl.evaluation.tables import markdown_table
+
     tasks = utils.tasks(cfg)
     arms, base = s["arms"], s["baselines"]
-    cols = list(arms) + list(base)
-    lines = ["| Task | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
-    for i, t in enumerate(tasks):
-        vals = [_pct(arms[a]["per_task"][i]) for a in arms] + [_pct(base[b]["per_task"][i]) for b in base]
-        lines.append(f"| {t} | " + " | ".join(vals) + " |")
-    avg = [f"**{_pct(arms[a]['mean'])}**" for a in arms] + [f"**{_pct(base[b]['mean'])}**" for b in base]
-    lines.append("| **Average SR** | " + " | ".join(avg) + " |")
-    ci = [f"[{_pct(arms[a]['ci95'][0])}, {_pct(arms[a]['ci95'][1])}]" for a in arms] + ["" for _ in base]
-    lines.append("| 95% interval | " + " | ".join(ci) + " |")
-    lines.append("| per training seed | " + " | ".join(" / ".join(_pct(v) for v in arms[a]["per_seed"]) for a in arms)
-                 + " | " * len(base) + " |")
-    lines.append("| training seeds | " + " | ".join(str(len(arms[a]["seeds"])) for a in arms)
-                 + " | " * len(base) + " |")
-    out = ["## Success rate (%), Table 3 layout", "", *lines, ""]
+    out = ["## Success rate (%), Table 3 layout", "",
+           markdown_table(["Task", *arms, *base], _success_rows(tasks, arms, base)), ""]
     if s["differences"]:
-        ref = s["reference"]
-        out += [f"## Paired difference: {ref} minus each arm (percentage points)", "",
-                "| arm | difference | 95% interval | detectable (80% power) | seeds |", "|---|---:|---:|---:|---:|"]
-        for arm, d in s["differences"].items():
-            out.append(f"| {arm} | {100 * d['difference']:+.1f} | [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}] | "
-                       f"{100 * d['detectable']:.1f} | {len(d['seeds'])} |")
-        out.append("")
+        rows = [[arm, f"{100 * d['difference']:+.1f}", f"[{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]",
+                 f"{100 * d['detectable']:.1f}", len(d["seeds"])] for arm, d in s["differences"].items()]
+        out += [f"## Paired difference: {s['reference']} minus each arm (percentage points)", "",
+                markdown_table(["arm", "difference", "95% interval", "detectable (80% power)", "seeds"], rows), ""]
     counts = s.get("counts") or {}
     if any(n for row in counts.values() for _, n in row.values()):
+        rows = [[t, *(f"{counts[a][t][0]}/{counts[a][t][1]}" for a in counts)] for t in tasks]
         out += ["## Episodes played so far (successes / episodes, every training seed, finished or not)", "",
-                "| Task | " + " | ".join(counts) + " |", "|---|" + "---:|" * len(counts)]
-        for t in utils.tasks(cfg):
-            out.append(f"| {t} | " + " | ".join(f"{counts[a][t][0]}/{counts[a][t][1]}" for a in counts) + " |")
-        out.append("")
+                markdown_table(["Task", *counts], rows), ""]
     if s["tracks"]:
         from recipes.common.report import track_table
 

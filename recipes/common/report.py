@@ -14,9 +14,10 @@ import torch
 
 from jopat_rl.atomic import atomic_write_text
 from jopat_rl.devices import make_generator, module_device
+from jopat_rl.evaluation.tables import markdown_table
 
 __all__ = ["write_json", "plot_loss_curves", "success_table", "plot_track_overlay", "record_rollout_video",
-           "ablation_table", "track_table", "plot_track_error"]
+           "track_table", "plot_track_error"]
 
 
 def _subplots(nrows: int, ncols: int, figsize, **kwargs):
@@ -73,31 +74,9 @@ def plot_loss_curves(histories: Mapping[str, list[dict]], path: str | os.PathLik
 
 def success_table(rows: Mapping[str, object]) -> str:
     """Markdown table of :class:`~jopat_rl.evaluation.TaskResult` rows keyed by policy name."""
-    lines = ["| Policy | Task | SR (%) | 95% Wilson CI (%) | Successes | Mean length |", "|---|---|---:|---:|---:|---:|"]
-    for name, r in rows.items():
-        lo, hi = r.ci95
-        lines.append(f"| {name} | {r.task} | {100 * r.success_rate:.1f} | [{100 * lo:.1f}, {100 * hi:.1f}] | "
-                     f"{r.successes}/{r.episodes} | {r.mean_length:.1f} |")
-    return "\n".join(lines)
-
-
-def ablation_table(results: Mapping[str, Mapping[str, object]], tasks: Sequence[str]) -> str:
-    """Paper Table-3 layout: one row per task, one SR column per variant, then the average."""
-    variants = list(results)
-    lines = ["| Task | " + " | ".join(variants) + " |", "|---|" + "---:|" * len(variants)]
-    for t in tasks:
-        cells = []
-        for v in variants:
-            r = results[v].get(t)
-            cells.append("-" if r is None else f"{100 * r.success_rate:.0f}")
-        lines.append(f"| {t} | " + " | ".join(cells) + " |")
-    avg = []
-    for v in variants:
-        rs = [results[v][t] for t in tasks if t in results[v]]
-        s, n = sum(r.successes for r in rs), sum(r.episodes for r in rs)
-        avg.append(f"**{100 * s / n:.1f}**" if n else "-")
-    lines.append("| **Average SR** | " + " | ".join(avg) + " |")
-    return "\n".join(lines)
+    body = [[name, r.task, f"{100 * r.success_rate:.1f}", f"[{100 * r.ci95[0]:.1f}, {100 * r.ci95[1]:.1f}]",
+             f"{r.successes}/{r.episodes}", f"{r.mean_length:.1f}"] for name, r in rows.items()]
+    return markdown_table(["Policy", "Task", "SR (%)", "95% Wilson CI (%)", "Successes", "Mean length"], body, left=2)
 
 
 def _num(v, fmt: str = ".2f") -> str:
@@ -108,19 +87,17 @@ def track_table(rows: Mapping[str, Mapping | None]) -> str:
     """Markdown table of :func:`~jopat_rl.evaluation.sampled_track_metrics` results keyed by model name:
     a row per model and one for its no-motion reference; ``-`` where a metric does not apply (no
     visibility head) and "no tracks" for a ``None`` entry (a variant without tracks)."""
-    lines = ["| Tracks | Windows | Error (px) | δ_avg | OA | AJ | Motion (px/step) |",
-             "|---|---:|---:|---:|---:|---:|---:|"]
+    body = []
     for name, m in rows.items():
         if m is None:
-            lines.append(f"| {name} | no tracks | - | - | - | - | - |")
+            body.append([name, "no tracks", *["-"] * 5])
             continue
-        for label, s, motion in ((name, m["model"], m["model"]["motion_px"]),
-                                 (f"{name}: no-motion reference", m["no_motion"], 0.0)):
-            lines.append(f"| {label} | {m['windows']} | {_num(s['error_px'])} | "
-                         f"{_num(s['average_position_accuracy'])} | {_num(s.get('occlusion_accuracy'))} | "
-                         f"{_num(s.get('average_jaccard'))} | {_num(motion)} |")
-        lines.append(f"| {name}: ground truth | {m['windows']} | - | - | - | - | {_num(m['gt_motion_px'])} |")
-    return "\n".join(lines)
+        for label, sc, motion in ((name, m["model"], m["model"]["motion_px"]),
+                                  (f"{name}: no-motion reference", m["no_motion"], 0.0)):
+            body.append([label, m["windows"], _num(sc["error_px"]), _num(sc["average_position_accuracy"]),
+                         _num(sc.get("occlusion_accuracy")), _num(sc.get("average_jaccard")), _num(motion)])
+        body.append([f"{name}: ground truth", m["windows"], *["-"] * 4, _num(m["gt_motion_px"])])
+    return markdown_table(["Tracks", "Windows", "Error (px)", "δ_avg", "OA", "AJ", "Motion (px/step)"], body)
 
 
 def plot_track_error(track_metrics: Mapping, path: str | os.PathLike, title: str = "held-out tracks") -> Path:

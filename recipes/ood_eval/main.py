@@ -1,12 +1,17 @@
 """OOD evaluation: a policy under each perturbation, written as the paper's Table 7 (rows = tasks).
 
+    python -m recipes.ood_eval.main run_dir=runs/ood_eval
+    python -m recipes.ood_eval.main +policies.jopat=runs/train/model.pt episodes=10 select=[clean,occluder]
+
+The flags of the argparse version still work and become these overrides (:func:`legacy_overrides`)::
+
     python -m recipes.ood_eval.main --config recipes/ood_eval/config.yaml --out runs/ood_eval
     python -m recipes.ood_eval.main --policies jopat=runs/train/model.pt expert=expert --episodes 10
 
 Every (policy, variant, task, seed) runs through :func:`jopat_rl.evaluation.evaluate` on
 ``make_metaworld_env(..., perturbations=parse_perturbations(spec))`` (or, with ``env: libero``,
 :func:`jopat_rl.envs.perturbations.libero.make_libero_ood_env`). Simulator faults end their
-episode as a failure and are counted (``FaultGuard``). Outputs under ``--out``: ``table.md``
+episode as a failure and are counted (``FaultGuard``). Outputs under ``run_dir``: ``table.md``
 (one Table-7-style table per policy with the variants as columns, and, with several policies,
 one per variant with the policies as columns), ``results.json`` (every episode) and the
 resolved ``config.yaml``.
@@ -20,7 +25,6 @@ path (a ``JOPATWorldModel.save`` file or a training checkpoint, whose EMA weight
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import time
@@ -29,13 +33,51 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import yaml  # noqa: E402
+from recipes.common import cli  # noqa: E402
 
-from jopat_rl.envs.metaworld import make_metaworld_env  # noqa: E402
-from jopat_rl.envs.perturbations import parse_perturbations  # noqa: E402
-from jopat_rl.evaluation import evaluate  # noqa: E402
+# the argparse flags of the first version of this recipe -> the Hydra key they set
+_LIST_FLAGS = {"--tasks": "tasks", "--seeds": "seeds", "--variants": "select", "--policies": "policies"}
+_VALUE_FLAGS = {"--out": "run_dir", "--episodes": "episodes", "--max-steps": "max_steps"}
 
-HERE = Path(__file__).resolve().parent
+
+def legacy_overrides(argv: list[str]) -> list[str]:
+    """``argv`` with the argparse flags (``--out DIR``, ``--tasks A B``, ``--episodes N``, ``--seeds 1 2``,
+    ``--max-steps N``, ``--variants NAME|NAME=SPEC ...``, ``--policies NAME=SPEC ...``, ``--config FILE``)
+    rewritten as Hydra overrides; everything else is kept as it is. A list flag takes the words up to the
+    next ``--`` flag.
+
+    Examples:
+        >>> legacy_overrides(["--out", "runs/x", "--seeds", "100", "101", "--variants", "clean", "blur=occluder"])
+        ['run_dir=runs/x', 'seeds=[100,101]', 'select=[clean,blur]', '++variants.blur=occluder']
+        >>> legacy_overrides(["--policies", "jopat=runs/m.pt", "expert=expert"])
+        ['~policies', "+policies={jopat:'runs/m.pt',expert:'expert'}"]
+    """
+    options, out, i = [], [], 0
+    while i < len(argv):
+        flag, j = argv[i], i + 1
+        if flag in _VALUE_FLAGS or flag == "--config":
+            j = i + 2
+        elif flag in _LIST_FLAGS:
+            while j < len(argv) and not argv[j].startswith("--"):
+                j += 1
+        values = argv[i + 1:j]
+        if flag == "--config":
+            path = Path(values[0]).resolve()
+            options += [f"--config-path={path.parent}", f"--config-name={path.stem}"]
+        elif flag in _VALUE_FLAGS:
+            out.append(f"{_VALUE_FLAGS[flag]}={values[0]}")
+        elif flag == "--policies":
+            pairs = [v.split("=", 1) for v in values]
+            out += ["~policies", "+policies={" + ",".join(f"{k}:'{s}'" for k, s in pairs) + "}"]
+        elif flag == "--variants":
+            out.append(f"select=[{','.join(v.split('=', 1)[0] for v in values)}]")
+            out += [f"++variants.{v.split('=', 1)[0]}={v.split('=', 1)[1]}" for v in values if "=" in v]
+        elif flag in _LIST_FLAGS:
+            out.append(f"{_LIST_FLAGS[flag]}=[{','.join(values)}]")
+        else:
+            (options if flag.startswith("-") else out).append(flag)
+        i = j
+    return options + out  # Hydra's parser takes its options first and one run of overrides
 
 
 def load_policy(spec: str, tasks: list[str], device: str = "auto"):
@@ -53,44 +95,75 @@ def load_policy(spec: str, tasks: list[str], device: str = "auto"):
     from jopat_rl.training.checkpoint import load_world_model
 
     model = load_world_model(spec, use_ema=True)  # a training checkpoint (EMA weights) or a model file
-    return make_jopat_policy(model.to(resolve_device(device))), {"image_size": model.cfg.image_size, "frame_history": model.cfg.obs_history}
+    return make_jopat_policy(model.to(resolve_device(device))), {"image_size": model.cfg.image_size,
+                                                                "frame_history": model.cfg.obs_history}
 
 
 def table7(rows: dict[str, dict[str, float]], columns: list[str], title: str = "Task") -> str:
     """Markdown in the layout of the paper's Table 7: one row per task, one SR column per
     variant/checkpoint, then an ``Avg.`` row (unweighted mean over tasks); SR as fractions."""
-    lines = [f"| {title} | " + " | ".join(columns) + " |", "|---|" + "---:|" * len(columns)]
-    for task, cells in rows.items():
-        lines.append(f"| {task} | " + " | ".join(f"{cells[c]:.2f}" if c in cells else "-" for c in columns) + " |")
+    from jopat_rl.evaluation.tables import markdown_table
+
     avg = {c: sum(r[c] for r in rows.values() if c in r) / max(1, sum(c in r for r in rows.values()))
            for c in columns}
-    lines.append("| Avg. | " + " | ".join(f"{avg[c]:.2f}" for c in columns) + " |")
-    return "\n".join(lines)
+    body = [[task, *(f"{cells[c]:.2f}" if c in cells else "-" for c in columns)] for task, cells in rows.items()]
+    return markdown_table([title, *columns], [*body, ["Avg.", *(f"{avg[c]:.2f}" for c in columns)]])
 
 
-def run(cfg: dict) -> dict:
+def plan(cfg) -> dict:
+    """The run as a plain dict: the config with ``variants`` narrowed to ``select`` (LIBERO: its
+    ``libero.variants``); ``run_dir`` and ``select`` are not part of it. This is the ``config.yaml`` written."""
+    from omegaconf import OmegaConf
+
+    d = OmegaConf.to_container(cfg, resolve=True)
+    d.pop("run_dir", None)
+    select = list(d.pop("select", None) or [])
+    unknown = [v for v in select if v not in d["variants"]]
+    if unknown:
+        from recipes.common.recipe_config import RecipeConfigError
+
+        raise RecipeConfigError(f"select: {unknown} are not variants; the variants are {list(d['variants'])} "
+                                f"(add one with ++variants.NAME=SPEC)")
+    if select:
+        d["variants"] = {v: d["variants"][v] for v in select}
+    if d.get("env", "metaworld") == "libero":
+        d["variants"] = {v: v for v in d.get("libero", {}).get("variants", ["clean"])}
+    return d
+
+
+def _factory(cfg: dict, vname: str, vspec: str, env_kwargs: dict):
+    """``factory(task, seed)`` of the variant's perturbed env."""
+    if cfg.get("env", "metaworld") == "libero":
+        from jopat_rl.envs.perturbations.libero import make_libero_ood_env
+
+        suite = cfg.get("libero", {}).get("suite", "libero_10")
+
+        def factory(task, seed, _v=vname, _suite=suite):
+            return make_libero_ood_env(_v, int(task), base_suite=_suite, seed=seed,
+                                       image_size=cfg.get("image_size", 224))
+        return factory
+    from jopat_rl.envs.metaworld import make_metaworld_env
+    from jopat_rl.envs.perturbations import parse_perturbations
+
+    kw = dict(camera=cfg.get("camera", "corner"), max_steps=cfg.get("max_steps"),
+              image_size=cfg.get("image_size", 64), pixels=bool(cfg.get("render", True) or env_kwargs))
+    kw.update(env_kwargs)
+    return partial(make_metaworld_env, perturbations=parse_perturbations(vspec), **kw)
+
+
+def evaluate_all(cfg: dict) -> dict:
+    """``{policy: {variant: {task: TaskResult.as_dict()}}}`` for the plan ``cfg`` (:func:`plan`)."""
+    from jopat_rl.evaluation import evaluate
+
     tasks, variants, policies = cfg["tasks"], cfg["variants"], cfg["policies"]
     results: dict = {}
     for pname, pspec in policies.items():
-        policy, env_kwargs = load_policy(str(pspec), tasks, cfg.get("device", "auto")) if cfg.get("env", "metaworld") == "metaworld" \
-            else (str(pspec), {})
+        policy, env_kwargs = load_policy(str(pspec), tasks, cfg.get("device", "auto")) \
+            if cfg.get("env", "metaworld") == "metaworld" else (str(pspec), {})
         for vname, vspec in variants.items():
             t0 = time.perf_counter()
-            if cfg.get("env", "metaworld") == "libero":
-                from jopat_rl.envs.perturbations.libero import make_libero_ood_env
-
-                suite = cfg.get("libero", {}).get("suite", "libero_10")
-
-                def factory(task, seed, _v=vname, _suite=suite):
-                    return make_libero_ood_env(_v, int(task), base_suite=_suite, seed=seed,
-                                               image_size=cfg.get("image_size", 224))
-            else:
-                kw = dict(camera=cfg.get("camera", "corner"), max_steps=cfg.get("max_steps"),
-                          image_size=cfg.get("image_size", 64), pixels=bool(cfg.get("render", True) or env_kwargs))
-                kw.update(env_kwargs)
-                factory = partial(make_metaworld_env, perturbations=parse_perturbations(vspec), **kw)
-            report = evaluate(policy, factory, episodes=int(cfg["episodes"]), seeds=cfg.get("seeds", [0]),
-                              tasks=[str(t) for t in tasks])
+            report = evaluate(policy, _factory(cfg, vname, vspec, env_kwargs), episodes=int(cfg["episodes"]),
+                              seeds=cfg.get("seeds", [0]), tasks=[str(t) for t in tasks])
             for r in report:
                 results.setdefault(pname, {}).setdefault(vname, {})[r.task] = r.as_dict()
             faults = sum(r.num_faults for r in report)
@@ -119,39 +192,19 @@ def tables(results: dict, cfg: dict) -> str:
     return "\n\n".join(out) + "\n"
 
 
-def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--config", default=str(HERE / "config.yaml"))
-    p.add_argument("--out", default="runs/ood_eval")
-    p.add_argument("--tasks", nargs="+")
-    p.add_argument("--episodes", type=int)
-    p.add_argument("--seeds", nargs="+", type=int)
-    p.add_argument("--max-steps", type=int)
-    p.add_argument("--variants", nargs="+", help="subset of the config's variants, or NAME=SPEC pairs")
-    p.add_argument("--policies", nargs="+", help="NAME=SPEC pairs (SPEC: expert, random or a checkpoint path)")
-    a = p.parse_args(argv)
-    cfg = yaml.safe_load(Path(a.config).read_text())
+def run(cfg) -> dict:
+    import yaml
+
     from jopat_rl.devices import resolve_device
+    from recipes.common.run_dir import make_run_dir
 
     resolve_device(cfg.get("device", "auto"))  # an unknown device is refused before any episode
-    for k in ("tasks", "episodes", "seeds"):
-        if getattr(a, k) is not None:
-            cfg[k] = getattr(a, k)
-    if a.max_steps is not None:
-        cfg["max_steps"] = a.max_steps
-    if a.variants:
-        cfg["variants"] = {v.split("=", 1)[0]: (v.split("=", 1)[1] if "=" in v else cfg["variants"][v])
-                           for v in a.variants}
-    if a.policies:
-        cfg["policies"] = dict(s.split("=", 1) for s in a.policies)
-    if cfg.get("env", "metaworld") == "libero":
-        cfg["variants"] = {v: v for v in cfg.get("libero", {}).get("variants", ["clean"])}
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+    d = plan(cfg)
+    out = make_run_dir(cfg)
+    (out / "config.yaml").write_text(yaml.safe_dump(d, sort_keys=False))
     t0 = time.perf_counter()
-    results = run(cfg)
-    text = tables(results, cfg) + f"\nWall time: {time.perf_counter() - t0:.0f} s.\n"
+    results = evaluate_all(d)
+    text = tables(results, d) + f"\nWall time: {time.perf_counter() - t0:.0f} s.\n"
     (out / "table.md").write_text(text)
     (out / "results.json").write_text(json.dumps(results, indent=1))
     print(text)
@@ -159,4 +212,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    cli.main(run, __file__, translate=legacy_overrides)
