@@ -8,7 +8,8 @@ One concept per module:
 * :mod:`.checkpoint`   atomic, rotating checkpoints and exact resume
 * :mod:`.seeding`      seeds and RNG states
 * :mod:`.distributed`  torchrun + DistributedDataParallel (NCCL on CUDA / gloo), ``no_sync`` micro-steps
-* :mod:`.trainer`      the loop (:func:`train`); global batch sizes and gradient accumulation
+* :mod:`.trainer`      the loop (:func:`train`), its optimiser (:func:`make_optimizer`); global batch sizes
+  and gradient accumulation
 * :mod:`.speed`        how a step runs: precision, AdamW implementation, compilation
 """
 
@@ -25,12 +26,12 @@ from jopat_rl.training.distributed import (
 from jopat_rl.training.ema import EMA, ema_decay_at
 from jopat_rl.training.schedules import lr_multiplier, make_lr_schedule
 from jopat_rl.training.seeding import get_rng_state, seed_everything, set_rng_state
-from jopat_rl.training.trainer import TrainConfig, TrainResult, train
+from jopat_rl.training.trainer import TrainConfig, TrainResult, make_optimizer, train
 
 __all__ = [
     "CheckpointManager", "load_world_model",
     "DistInfo", "LossWrapper", "cleanup_distributed", "ddp_device_ids", "init_distributed", "no_sync_unless", "wrap_ddp",
     "EMA", "ema_decay_at", "lr_multiplier", "make_lr_schedule",
     "get_rng_state", "seed_everything", "set_rng_state",
-    "TrainConfig", "TrainResult", "train",
+    "TrainConfig", "TrainResult", "make_optimizer", "train",
 ]

@@ -46,13 +46,23 @@ from jopat_rl.training.schedules import SCHEDULES, make_lr_schedule
 from jopat_rl.training.seeding import seed_everything
 from jopat_rl.training.speed import ADAMW_IMPLS, PRECISIONS, autocast, autocast_dtype, compiled_dit, make_adamw
 
-__all__ = ["TrainConfig", "TrainResult", "train", "batch_to_device"]
+__all__ = ["TrainConfig", "TrainResult", "make_optimizer", "train", "batch_to_device"]
 
 # The paper's optimisation (appendix, tab:hyperparams), shared by pretraining and finetuning;
 # the table gives no step count, EMA decay or gradient clipping. Read through TrainConfig.paper_*.
 PAPER_OPTIMISATION = {"lr": 1e-4, "weight_decay": 1e-6, "betas": (0.9, 0.999), "warmup_steps": 1000}
 PAPER_GLOBAL_BATCH = {"pretrain": 144, "finetune": 72}
 PAPER_SCHEDULE = {"pretrain": "constant", "finetune": "cosine"}
+
+# What TrainConfig.field_problems checks: the integer fields and their minimum, and the number fields with
+# their bounds (lower, upper) and what the value must be.
+_MIN_INT = {"steps": 1, "grad_accumulation": 1, "warmup_steps": 0, "log_every": 1, "ckpt_every": 0, "keep_last": 1}
+_NUMBERS = {
+    "lr": (lambda v: v > 0, lambda v: True, "a number > 0"),
+    "weight_decay": (lambda v: v >= 0, lambda v: True, "a number >= 0"),
+    "grad_clip": (lambda v: v >= 0, lambda v: True, "a number >= 0"),
+    "ema_decay": (lambda v: v >= 0, lambda v: v < 1, "a number in [0, 1)"),
+}
 
 
 @dataclass
@@ -142,40 +152,45 @@ class TrainConfig:
                              f"that is a multiple of {parts}, or another grad_accumulation")
         return self.batch_size // parts
 
+    def field_problems(self):
+        """``(field, value, what it must be)`` for every field with a wrong type or value, e.g.
+        ``("steps", -5, "an integer >= 1")``: :meth:`problems` writes them as ``steps=-5 must be an integer >= 1``,
+        the recipes' config check as ``pretrain.steps: expected an integer >= 1, got -5``."""
+        def is_int(v):
+            return isinstance(v, int) and not isinstance(v, bool)
+
+        def is_num(v):
+            return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+        for name, lo in _MIN_INT.items():
+            v = getattr(self, name)
+            if not is_int(v) or v < lo:
+                yield name, v, f"an integer >= {lo}"
+        if self.batch_size is not None and (not is_int(self.batch_size) or self.batch_size < 1):
+            yield "batch_size", self.batch_size, "an integer >= 1 (or None)"
+        for name, (lo, hi, text) in _NUMBERS.items():
+            v = getattr(self, name)
+            if not is_num(v) or not lo(v) or not hi(v):
+                yield name, v, text
+        b = self.betas
+        if not (isinstance(b, (tuple, list)) and len(b) == 2 and all(is_num(x) and 0 <= x < 1 for x in b)):
+            yield "betas", b, "two numbers in [0, 1)"
+        for name, choices in (("schedule", SCHEDULES), ("precision", PRECISIONS), ("adamw_impl", ADAMW_IMPLS)):
+            if getattr(self, name) not in choices:
+                yield name, getattr(self, name), f"one of {list(choices)}"
+        if not isinstance(self.compile, bool):
+            yield "compile", self.compile, "true or false"
+
     def problems(self):
-        if self.steps < 1:
-            yield f"steps={self.steps} must be >= 1"
-        if self.batch_size is not None and (isinstance(self.batch_size, bool) or not isinstance(self.batch_size, int)
-                                            or self.batch_size < 1):
-            yield f"batch_size={self.batch_size!r} must be an integer >= 1 (or None)"
-        if (isinstance(self.grad_accumulation, bool) or not isinstance(self.grad_accumulation, int)
-                or self.grad_accumulation < 1):
-            yield f"grad_accumulation={self.grad_accumulation!r} must be an integer >= 1"
-        elif isinstance(self.batch_size, int) and self.batch_size >= 1 and self.batch_size % self.grad_accumulation:
+        """Every problem of these settings, one sentence each (:meth:`validate` raises them)."""
+        wrong = set()
+        for name, value, what in self.field_problems():
+            wrong.add(name)
+            yield f"{name}={value!r} must be {what}"
+        if not {"batch_size", "grad_accumulation"} & wrong and self.batch_size is not None \
+                and self.batch_size % self.grad_accumulation:
             yield (f"batch_size={self.batch_size} (the global batch) must be a multiple of grad_accumulation="
                    f"{self.grad_accumulation} (and of grad_accumulation x world_size under DDP)")
-        if not self.lr > 0:
-            yield f"lr={self.lr} must be > 0"
-        if self.weight_decay < 0:
-            yield f"weight_decay={self.weight_decay} must be >= 0"
-        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
-            yield f"betas={self.betas} must be two numbers in [0, 1)"
-        if self.schedule not in SCHEDULES:
-            yield f"schedule={self.schedule!r} must be one of {SCHEDULES}"
-        if self.warmup_steps < 0:
-            yield f"warmup_steps={self.warmup_steps} must be >= 0"
-        if not 0 <= self.ema_decay < 1:
-            yield f"ema_decay={self.ema_decay} must lie in [0, 1)"
-        if self.grad_clip < 0:
-            yield f"grad_clip={self.grad_clip} must be >= 0"
-        if self.log_every < 1 or self.ckpt_every < 0 or self.keep_last < 1:
-            yield f"need log_every >= 1, ckpt_every >= 0, keep_last >= 1 (got {self.log_every}, {self.ckpt_every}, {self.keep_last})"
-        if self.precision not in PRECISIONS:
-            yield f"precision={self.precision!r} must be one of {PRECISIONS}"
-        if self.adamw_impl not in ADAMW_IMPLS:
-            yield f"adamw_impl={self.adamw_impl!r} must be one of {ADAMW_IMPLS}"
-        if not isinstance(self.compile, bool):
-            yield f"compile={self.compile!r} must be true or false"
 
     def validate(self, where: str = "train") -> TrainConfig:
         errors = list(self.problems())
@@ -253,13 +268,129 @@ def batch_to_device(batch, device: torch.device):
     return batch.to(device, non_blocking=device.type == "cuda")
 
 
+def make_optimizer(model: nn.Module, cfg: TrainConfig):
+    """``(optimizer, lr_schedule)`` of one stage: AdamW (``cfg.adamw_impl``) over ``model``'s trainable
+    parameters with ``cfg.lr``, ``weight_decay`` and ``betas``, and the warmup + constant / cosine schedule
+    (:func:`~jopat_rl.training.schedules.make_lr_schedule`) over ``cfg.steps``; what :func:`train` builds
+    when it is given none.
+
+    Examples:
+        >>> import torch
+        >>> from jopat_rl.training import TrainConfig, make_optimizer
+        >>> opt, sched = make_optimizer(torch.nn.Linear(2, 2), TrainConfig(steps=10, lr=1e-3, warmup_steps=0))
+        >>> type(opt).__name__, opt.param_groups[0]["lr"]
+        ('AdamW', 0.001)
+    """
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = make_adamw(params, cfg.adamw_impl, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=tuple(cfg.betas))
+    return opt, make_lr_schedule(opt, cfg.schedule, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
+
+
+@dataclass
+class _Loop:
+    """What one run of :func:`train` holds while it steps (built once by :func:`train`)."""
+
+    name: str
+    cfg: TrainConfig
+    model: nn.Module
+    params: list
+    loss_fn: nn.Module
+    opt: torch.optim.Optimizer
+    sched: object
+    ema: EMA
+    sample_batch: Callable[[], object]
+    micro: int | None
+    amp_dtype: object
+    device: torch.device
+    dist_info: DistInfo
+    logger: object = None
+
+
+def _resume(loop: _Loop, mgr: CheckpointManager) -> tuple[int, int | None, LossHistory]:
+    """``(first step, resumed-from step or None, history)``: the latest checkpoint restored when ``cfg.resume``."""
+    cfg, dist_info = loop.cfg, loop.dist_info
+    if not (cfg.resume and mgr.latest() is not None):
+        return 0, None, LossHistory()
+    payload = mgr.load(model=loop.model, optimizer=loop.opt, lr_schedule=loop.sched, ema=loop.ema)
+    start = int(payload["step"])
+    history = LossHistory.from_state(payload["extra"].get("history", []))
+    if dist_info.enabled:  # every rank resumes with its own stream, derived from the step
+        seed_everything(cfg.seed + dist_info.rank + 7919 * start)
+    if dist_info.is_main:
+        print(f"[{loop.name}] resumed from {mgr.latest()} at step {start}")
+    return start, start, history
+
+
+def _micro_step(loop: _Loop, step: int, micro_step: int) -> tuple[dict[str, float], float | None]:
+    """One micro-batch: sample, forward, backward; on the step's last micro-step also clip, step the
+    optimizer, the schedule and the EMA. Returns the micro-step's scalars and (last only) the grad norm."""
+    name, cfg, accum = loop.name, loop.cfg, loop.cfg.grad_accumulation
+    last = micro_step == accum - 1
+    with timeit(f"{name}/sample"):
+        batch = loop.sample_batch()
+    if loop.micro is not None and batch.numel() != loop.micro:
+        raise ValueError(
+            f"[{name}] step {step}: the sampler returned {batch.numel()} samples, but the per-process "
+            f"micro-batch is {loop.micro} (batch_size={cfg.batch_size} global / (world_size="
+            f"{loop.dist_info.world_size} x grad_accumulation={accum})); build the sampler with "
+            f"TrainConfig.micro_batch_size(world_size)")
+    batch = batch_to_device(batch, loop.device)
+    gnorm = None
+    # all but the last micro-step only add up gradients locally: one all-reduce per step
+    with no_sync_unless(loop.loss_fn, last):
+        with timeit(f"{name}/forward"), autocast(loop.device, loop.amp_dtype):
+            total, terms = loop.loss_fn(batch)
+        values = step_scalars(total, terms)  # the micro-step's one host sync before its backward
+        if not math.isfinite(values["loss"]):
+            where = f"step {step}" + (f" micro-step {micro_step}" if accum > 1 else "")
+            raise FloatingPointError(f"[{name}] {where}: loss is {values['loss']}; terms "
+                                     f"{ {k: v for k, v in values.items() if k != 'loss'} }")
+        with timeit(f"{name}/backward"):
+            # The mean over the step's micro-batches: its gradient is the large batch's.
+            # (accum == 1 backpropagates the loss itself: bitwise the runs before accumulation.)
+            (total if accum == 1 else total / accum).backward()
+            if last:
+                gnorm = float(torch.nn.utils.clip_grad_norm_(loop.params, cfg.grad_clip)) if cfg.grad_clip > 0 else 0.0
+                loop.opt.step()
+                loop.sched.step()
+                loop.ema.update(loop.model)
+    return values, gnorm
+
+
+def _optimizer_step(loop: _Loop, step: int) -> dict[str, float]:
+    """One optimizer step over ``grad_accumulation`` micro-batches: the logged row (averaged over processes)."""
+    lr = loop.opt.param_groups[0]["lr"]
+    loop.opt.zero_grad(set_to_none=True)
+    parts: list[dict[str, float]] = []  # the micro-steps' scalars
+    for micro_step in range(loop.cfg.grad_accumulation):
+        values, gnorm = _micro_step(loop, step, micro_step)
+        parts.append(values)
+    values = parts[0] if loop.cfg.grad_accumulation == 1 else mean_scalars(parts)
+    row = {"step": step + 1, "loss": values.pop("loss"), "lr": lr, "grad_norm": gnorm} | values
+    return all_reduce_mean(row, loop.dist_info) | {"step": step + 1}
+
+
+def _log(loop: _Loop, row: dict[str, float], bar) -> None:
+    """The progress bar and the logger's scalars (and ``timeit`` timings) of a logged step."""
+    step = row["step"]
+    bar.set_postfix(loss=f"{row['loss']:.3f}", lr=f"{row['lr']:.1e}")
+    if loop.logger is not None:
+        for k, v in row.items():
+            if k != "step" and math.isfinite(v):
+                loop.logger.log_scalar(f"{loop.name}/{k}", v, step=step)
+        for k, v in timeit.todict(percall=True).items():
+            loop.logger.log_scalar(f"{loop.name}/time/{k.split('/')[-1]}_s", float(v), step=step)
+
+
 def train(model: nn.Module, sample_batch: Callable[[], object], cfg: TrainConfig, run_dir: str | os.PathLike, *,
           name: str = "train", logger=None, dist_info: DistInfo = DistInfo(), recipe_config: dict | None = None,
-          progress: bool = True, loss_module: nn.Module | None = None) -> TrainResult:
+          progress: bool = True, loss_module: nn.Module | None = None, optimizer: torch.optim.Optimizer | None = None,
+          lr_schedule=None) -> TrainResult:
     """Train ``model`` for ``cfg.steps`` steps on batches from ``sample_batch()`` (see module docstring).
 
     Checkpoints go to ``run_dir/checkpoints`` (written by rank 0). ``loss_module`` defaults to
-    ``JOPATLoss(model)``. ``sample_batch()`` must return :meth:`TrainConfig.micro_batch_size`
+    ``JOPATLoss(model)``, ``optimizer`` and ``lr_schedule`` to :func:`make_optimizer` ``(model, cfg)``
+    (give both or neither). ``sample_batch()`` must return :meth:`TrainConfig.micro_batch_size`
     ``(dist_info.world_size)`` samples (when ``cfg.batch_size`` is set); it is called
     ``cfg.grad_accumulation`` times per step. After the last step the parameters' ``.grad`` hold
     that step's (accumulated, clipped) gradients.
@@ -267,97 +398,42 @@ def train(model: nn.Module, sample_batch: Callable[[], object], cfg: TrainConfig
     from tqdm.auto import tqdm
 
     cfg.validate(name)
+    if (optimizer is None) != (lr_schedule is None):
+        raise ValueError(f"[{name}] give both optimizer and lr_schedule (make_optimizer(model, cfg)) or neither")
     micro = cfg.micro_batch_size(dist_info.world_size)  # refuses a global batch that does not split, before any work
-    accum = cfg.grad_accumulation
     run_dir = Path(run_dir)
     seed_everything(cfg.seed + dist_info.rank)
     params = [p for p in model.parameters() if p.requires_grad]
     device = params[0].device
-    amp_dtype = autocast_dtype(cfg.precision, device)
-    opt = make_adamw(params, cfg.adamw_impl, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=tuple(cfg.betas))
-    sched = make_lr_schedule(opt, cfg.schedule, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
-    ema = EMA(model, cfg.ema_decay)
+    opt, sched = (optimizer, lr_schedule) if optimizer is not None else make_optimizer(model, cfg)
+    loop = _Loop(name, cfg, model, params, None, opt, sched, EMA(model, cfg.ema_decay), sample_batch, micro,
+                 autocast_dtype(cfg.precision, device), device, dist_info, logger)
     mgr = CheckpointManager(run_dir / "checkpoints", keep_last=cfg.keep_last)
-    history = LossHistory()
-    start, resumed = 0, None
-    if cfg.resume and mgr.latest() is not None:
-        payload = mgr.load(model=model, optimizer=opt, lr_schedule=sched, ema=ema)
-        start = resumed = int(payload["step"])
-        history = LossHistory.from_state(payload["extra"].get("history", []))
-        if dist_info.enabled:  # every rank resumes with its own stream, derived from the step
-            seed_everything(cfg.seed + dist_info.rank + 7919 * start)
-        if dist_info.is_main:
-            print(f"[{name}] resumed from {mgr.latest()} at step {start}")
-    loss_fn = wrap_ddp(LossWrapper(loss_module if loss_module is not None else JOPATLoss(model)), dist_info)
+    start, resumed, history = _resume(loop, mgr)
+    loop.loss_fn = wrap_ddp(LossWrapper(loss_module if loss_module is not None else JOPATLoss(model)), dist_info)
     model.train()
 
     def checkpoint(step: int) -> Path | None:
         if not dist_info.is_main:
             return None
-        return mgr.save(step, model, opt, sched, ema, recipe_config=recipe_config,
+        return mgr.save(step, model, opt, sched, loop.ema, recipe_config=recipe_config,
                         extra={"history": history.state(), "train_config": asdict(cfg), "name": name})
 
-    last_ckpt = None
     t0 = time.perf_counter()
     bar = tqdm(range(start, cfg.steps), desc=name, unit="step", disable=not (progress and dist_info.is_main),
                initial=start, total=cfg.steps, mininterval=2.0)
     with compiled_dit(model, cfg.compile):
         for step in bar:
-            lr = opt.param_groups[0]["lr"]
-            opt.zero_grad(set_to_none=True)
-            parts: list[dict[str, float]] = []  # the micro-steps' scalars
-            for micro_step in range(accum):
-                last = micro_step == accum - 1
-                with timeit(f"{name}/sample"):
-                    batch = sample_batch()
-                if micro is not None and batch.numel() != micro:
-                    raise ValueError(
-                        f"[{name}] step {step}: the sampler returned {batch.numel()} samples, but the per-process "
-                        f"micro-batch is {micro} (batch_size={cfg.batch_size} global / (world_size="
-                        f"{dist_info.world_size} x grad_accumulation={accum})); build the sampler with "
-                        f"TrainConfig.micro_batch_size(world_size)")
-                batch = batch_to_device(batch, device)
-                # all but the last micro-step only add up gradients locally: one all-reduce per step
-                with no_sync_unless(loss_fn, last):
-                    with timeit(f"{name}/forward"), autocast(device, amp_dtype):
-                        total, terms = loss_fn(batch)
-                    values = step_scalars(total, terms)  # the micro-step's one host sync before its backward
-                    if not math.isfinite(values["loss"]):
-                        where = f"step {step}" + (f" micro-step {micro_step}" if accum > 1 else "")
-                        raise FloatingPointError(f"[{name}] {where}: loss is {values['loss']}; terms "
-                                                 f"{ {k: v for k, v in values.items() if k != 'loss'} }")
-                    with timeit(f"{name}/backward"):
-                        # The mean over the step's micro-batches: its gradient is the large batch's.
-                        # (accum == 1 backpropagates the loss itself: bitwise the runs before accumulation.)
-                        (total if accum == 1 else total / accum).backward()
-                        if last:
-                            gnorm = (float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
-                                     if cfg.grad_clip > 0 else 0.0)
-                            opt.step()
-                            sched.step()
-                            ema.update(model)
-                parts.append(values)
-            values = parts[0] if accum == 1 else mean_scalars(parts)
-            row = {"step": step + 1, "loss": values.pop("loss"), "lr": lr, "grad_norm": gnorm} | values
-            row = all_reduce_mean(row, dist_info) | {"step": step + 1}
+            row = _optimizer_step(loop, step)
             history.append(row)
             if dist_info.is_main and ((step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps):
-                bar.set_postfix(loss=f"{row['loss']:.3f}", lr=f"{row['lr']:.1e}")
-                if logger is not None:
-                    for k, v in row.items():
-                        if k != "step" and math.isfinite(v):
-                            logger.log_scalar(f"{name}/{k}", v, step=step + 1)
-                    for k, v in timeit.todict(percall=True).items():
-                        logger.log_scalar(f"{name}/time/{k.split('/')[-1]}_s", float(v), step=step + 1)
+                _log(loop, row, bar)
             if cfg.ckpt_every and (step + 1) % cfg.ckpt_every == 0 and step + 1 < cfg.steps:
-                last_ckpt = checkpoint(step + 1)
+                checkpoint(step + 1)
     seconds = time.perf_counter() - t0
-    if start < cfg.steps or mgr.latest() is None:
-        last_ckpt = checkpoint(cfg.steps)
-    else:
-        last_ckpt = mgr.latest()
+    last_ckpt = checkpoint(cfg.steps) if start < cfg.steps or mgr.latest() is None else mgr.latest()
     bar.close()
     model.eval()
     if dist_info.is_main:
         (run_dir / f"{name}_history.json").write_text(json.dumps(history.to_list()))
-    return TrainResult(model, ema, history, seconds, resumed, last_ckpt)
+    return TrainResult(model, loop.ema, history, seconds, resumed, last_ckpt)

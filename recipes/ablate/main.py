@@ -144,12 +144,13 @@ def run_baselines(cfg, run_dir: Path) -> None:
 def run(cfg) -> dict:
     from recipes.ablate import report, utils
     from recipes.common import stages
+    from recipes.common.run_dir import make_run_dir
 
     cfg = utils.prepare(cfg)  # fills model.task_names, which the model check needs
     utils.validate(cfg)
     timeit.reset()
     stages.set_threads(cfg)
-    run_dir = utils.make_run_dir(cfg)
+    run_dir = make_run_dir(cfg)
     t0 = time.perf_counter()
     print(f"[ablate] {len(cfg.arms)} arms x {len(cfg.seeds)} training seeds on {len(utils.tasks(cfg))} tasks, "
           f"{cfg.eval.episodes} episodes per task; results under {run_dir}/", flush=True)

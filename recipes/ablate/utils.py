@@ -92,11 +92,6 @@ def make_data(cfg):
     return stages.make_data(cfg, demos=True, videos=needs_video(cfg), batch_size=bs, progress=cfg.progress)
 
 
-def make_run_dir(cfg) -> Path:
-    p = Path(cfg.run_dir)
-    p.mkdir(parents=True, exist_ok=True)
-    return p
-
 
 def seed_config(cfg, seed: int):
     """The config one training seed runs with (``seed`` drives initialisation, batches and sampling)."""

@@ -8,16 +8,17 @@ from pathlib import Path
 from jopat_rl.config import VARIANTS
 from jopat_rl.envs.metaworld import METAWORLD_CAMERAS
 from jopat_rl.loggers import LOGGERS, check_logger_available
-from jopat_rl.training.schedules import SCHEDULES
-from jopat_rl.training.speed import ADAMW_IMPLS, PRECISIONS
+from jopat_rl.training import TrainConfig
 
 # model.preset: a JOPATConfig classmethod. "paper" is the paper's model with its pretrained encoders
 # (checked here, before any data work: jopat_rl/weights.py); "paper_architecture" the same shapes
 # with weight-free stand-ins; "tiny" the CPU model.
 PRESETS = ("tiny", "paper", "paper_architecture")
 
-_TRAIN_KEYS = ("steps", "batch_size", "grad_accumulation", "lr", "weight_decay", "betas", "schedule", "warmup_steps",
-               "min_lr_ratio", "grad_clip", "ema_decay", "log_every", "ckpt_every", "keep_last", "precision", "adamw_impl", "compile")
+# A stage block (pretrain, finetune) holds TrainConfig fields (but seed, from the recipe's seed, and resume,
+# always on) and the finetuning keys that are not optimisation.
+_TRAIN_KEYS = tuple(k for k in TrainConfig.__dataclass_fields__ if k not in ("seed", "resume"))
+_STAGE_KEYS = ("demo_fraction", "init_from", "use_ema")
 
 
 def check_common(c) -> None:
@@ -79,38 +80,31 @@ def check_model(c):
 
 
 def check_stage(c, name: str) -> None:
+    """The ``name`` stage's settings, checked by :class:`~jopat_rl.training.TrainConfig` itself
+    (:meth:`~jopat_rl.training.TrainConfig.field_problems`, named ``<name>.<field>``), and whether its global
+    ``batch_size`` splits over the ``WORLD_SIZE`` processes torchrun starts."""
+    from omegaconf import OmegaConf
+
     stage = c.get(name)
     if stage is None:
         return
-    unknown = sorted(set(stage) - set(_TRAIN_KEYS) - {"demo_fraction", "init_from", "use_ema"})
+    unknown = sorted(set(stage) - set(_TRAIN_KEYS) - set(_STAGE_KEYS))
     if unknown:
         c.add(f"{name}: unknown keys {unknown}; known: {sorted(_TRAIN_KEYS)}")
-    c.integer(f"{name}.steps", 1)
-    batch = c.integer(f"{name}.batch_size", 1)
-    accum = c.integer(f"{name}.grad_accumulation", 1) if "grad_accumulation" in stage else 1
+    given = {k: c.get(f"{name}.{k}") for k in _TRAIN_KEYS if k in stage}  # a ??? value is named by c.get
+    given = {k: v for k, v in given.items() if not OmegaConf.is_missing(stage, k)}
+    given = {k: list(v) if OmegaConf.is_list(v) else v for k, v in given.items()}
+    tc = TrainConfig(**given)
+    wrong = set()
+    for key, value, what in tc.field_problems():
+        wrong.add(key)
+        c.add(f"{name}.{key}: expected {what}, got {value!r}")
+    batch, accum = tc.batch_size, tc.grad_accumulation
     world = int(os.environ.get("WORLD_SIZE", "1"))  # torchrun's: known before the process group starts
-    if batch is not None and accum is not None and batch % (world * accum):
+    if batch is not None and not {"batch_size", "grad_accumulation"} & wrong and batch % (world * accum):
         c.add(f"{name}.batch_size={batch} is the global batch: it must split evenly over WORLD_SIZE={world} "
               f"process(es) x {name}.grad_accumulation={accum}, but {batch} % {world * accum} = "
               f"{batch % (world * accum)}")
-    c.number(f"{name}.lr", 0, strict_min=True)
-    c.number(f"{name}.weight_decay", 0)
-    c.choice(f"{name}.schedule", SCHEDULES)
-    c.integer(f"{name}.warmup_steps", 0)
-    c.number(f"{name}.ema_decay", 0, 0.99999)
-    c.number(f"{name}.grad_clip", 0)
-    c.integer(f"{name}.ckpt_every", 0)
-    c.integer(f"{name}.keep_last", 1)
-    # How a step runs: optional (TrainConfig's defaults), checked where given.
-    if "precision" in stage:
-        c.choice(f"{name}.precision", PRECISIONS)
-    if "adamw_impl" in stage:
-        c.choice(f"{name}.adamw_impl", ADAMW_IMPLS)
-    if "compile" in stage and not isinstance(stage["compile"], bool):
-        c.add(f"{name}.compile: expected true or false, got {stage['compile']!r}")
-    betas = c.get(f"{name}.betas")
-    if betas is not None and (len(betas) != 2 or not all(isinstance(b, (int, float)) and 0 <= b < 1 for b in betas)):
-        c.add(f"{name}.betas: expected two numbers in [0, 1), got {list(betas)}")
 
 
 # The data.* options each data.kind reads; every other data.* key is refused. The recipes' config
@@ -245,8 +239,6 @@ def train_config(stage, seed: int):
     the other keys of a stage (``demo_fraction``, ``init_from``, ``use_ema``) are not optimisation."""
     from omegaconf import OmegaConf
 
-    from jopat_rl.training import TrainConfig
-
     d = OmegaConf.to_container(stage, resolve=True)
-    d = {k: v for k, v in d.items() if k not in ("demo_fraction", "init_from", "use_ema")}
+    d = {k: v for k, v in d.items() if k not in _STAGE_KEYS}
     return TrainConfig.from_mapping({**d, "seed": seed})

@@ -186,44 +186,109 @@ def _sized(sample, batch_size: int):
     return fn
 
 
+def make_logger(cfg, name: str, dist_info: DistInfo = DistInfo()):
+    """The torchrl logger of ``cfg.logger`` under ``run_dir/logs/<name>`` (on the main process only)."""
+    from jopat_rl.loggers import make_logger as _make_logger
+
+    return _make_logger(cfg.logger, cfg.run_dir, name) if dist_info.is_main else None
+
+
+def make_train_config(cfg, stage: str):
+    """The :class:`~jopat_rl.training.TrainConfig` of ``cfg.<stage>`` (``pretrain`` or ``finetune``), validated
+    by ``TrainConfig`` itself."""
+    return train_config(cfg[stage], cfg.seed)
+
+
+def make_pretrain_model(cfg, data, dist_info: DistInfo = DistInfo(), model_cfg=None):
+    """The freshly initialised model of action-free pretraining (``model.*``, ``action_dim`` and task
+    conditioning from ``data``; ``model_cfg`` replaces ``model.*``), on the stage's device."""
+    model_cfg, _ = _stage_model_cfg(cfg, data, model_cfg)
+    return builders.make_model(model_cfg, seed=cfg.seed, device=stage_device(cfg, dist_info))
+
+
+def make_finetune_model(cfg, data, init_from=None, dist_info: DistInfo = DistInfo(), model_cfg=None):
+    """The model finetuning starts from: ``init_from`` loaded strictly
+    (:func:`~jopat_rl.training.checkpoint.init_from_checkpoint`), except the groups in ``init_from_reinit``
+    (``[action]``: the action layers of another robot, e.g. DROID -> LIBERO) and a fresh task embedding when
+    the checkpoint had no task conditioning (both printed); the normalisers fitted on the demonstrations."""
+    model_cfg, action_dim_from = _stage_model_cfg(cfg, data, model_cfg)
+    use_ema = bool(cfg.finetune.get("use_ema", True))
+    return builders.make_model(model_cfg, init_from=init_from, use_ema=use_ema, demo_actions=data.demo_actions,
+                               seed=cfg.seed, action_dim_from=action_dim_from, device=stage_device(cfg, dist_info),
+                               demo_states=getattr(data, "demo_states", None),
+                               init_from_reinit=list(cfg.get("init_from_reinit") or []))
+
+
+def make_loss(cfg, model):
+    """The training objective: :class:`~jopat_rl.objectives.JOPATLoss` over ``model``.
+
+    The one place the recipes build their loss: the loss coefficients (``lambda_action``, ...) are passed
+    here once ``JOPATLoss`` takes them as constructor arguments; until then it reads them from
+    ``model.cfg``, as it always did."""
+    from jopat_rl.objectives import JOPATLoss
+
+    return JOPATLoss(model)
+
+
+def make_sampler(cfg, data, stage: str, train_cfg, dist_info: DistInfo = DistInfo()):
+    """``sample()`` of this process's micro-batch (``batch_size`` is global: each process samples its share):
+    action-free video for ``pretrain``; demonstrations for ``finetune``, mixed with video when
+    ``finetune.demo_fraction < 1`` (every sample of a video window has ``is_action_free=True``)."""
+    micro = train_cfg.micro_batch_size(dist_info.world_size)
+    if stage == "pretrain":
+        return _sized(data.sampler("video"), micro)
+    frac = float(cfg.finetune.get("demo_fraction", 1.0))
+    return _sized(data.sampler("mixed" if frac < 1.0 else "demo", demo_fraction=frac, batch_size=micro), micro)
+
+
+def fit(cfg, stage: str, model, sampler, train_cfg, run_dir: Path, *, loss, optimizer, logger=None,
+        dist_info: DistInfo = DistInfo(), progress: bool = True):
+    """:func:`jopat_rl.training.train` of one stage with the recipe's parts (``optimizer``: the pair of
+    :func:`~jopat_rl.training.make_optimizer`); the resolved recipe config goes into every checkpoint."""
+    from jopat_rl.training import train
+
+    opt, lr_schedule = optimizer
+    with timeit(stage):
+        return train(model, sampler, train_cfg, run_dir, name=stage, logger=logger, dist_info=dist_info,
+                     recipe_config=OmegaConf.to_container(cfg, resolve=True), progress=progress, loss_module=loss,
+                     optimizer=opt, lr_schedule=lr_schedule)
+
+
 def pretrain(cfg, data, run_dir: Path, logger=None, dist_info: DistInfo = DistInfo(), model_cfg=None,
              progress: bool = True):
     """Action-free pretraining: every sample has ``is_action_free=True`` (action branch masked)."""
-    from jopat_rl.training import train
+    from jopat_rl.training import make_optimizer
 
-    model_cfg, _ = _stage_model_cfg(cfg, data, model_cfg)
-    model = builders.make_model(model_cfg, seed=cfg.seed, device=stage_device(cfg, dist_info))
-    tc = train_config(cfg.pretrain, cfg.seed)
-    micro = tc.micro_batch_size(dist_info.world_size)  # batch_size is global: each process samples its share
-    with timeit("pretrain"):
-        res = train(model, _sized(data.sampler("video"), micro), tc, run_dir, name="pretrain", logger=logger,
-                    dist_info=dist_info, recipe_config=OmegaConf.to_container(cfg, resolve=True), progress=progress)
-    return res
+    train_cfg = make_train_config(cfg, "pretrain")
+    model = make_pretrain_model(cfg, data, dist_info, model_cfg)
+    loss = make_loss(cfg, model)
+    optimizer = make_optimizer(model, train_cfg)
+    sampler = make_sampler(cfg, data, "pretrain", train_cfg, dist_info)
+    return fit(cfg, "pretrain", model, sampler, train_cfg, run_dir, loss=loss, optimizer=optimizer, logger=logger,
+               dist_info=dist_info, progress=progress)
 
 
 def finetune(cfg, data, run_dir: Path, init_from=None, logger=None, dist_info: DistInfo = DistInfo(), model_cfg=None,
              progress: bool = True):
-    """All branches on demonstrations, optionally mixed with action-free video (``finetune.demo_fraction``).
+    """All branches on demonstrations, optionally mixed with action-free video (``finetune.demo_fraction``),
+    from ``init_from`` (:func:`make_finetune_model`)."""
+    from jopat_rl.training import make_optimizer
 
-    ``init_from`` loads strictly (:func:`~jopat_rl.training.checkpoint.init_from_checkpoint`), except the
-    groups in ``init_from_reinit`` (``[action]``: the action layers of another robot, e.g. DROID -> LIBERO)
-    and a fresh task embedding when the checkpoint had no task conditioning; both are printed."""
-    from jopat_rl.training import train
+    train_cfg = make_train_config(cfg, "finetune")
+    model = make_finetune_model(cfg, data, init_from, dist_info, model_cfg)
+    loss = make_loss(cfg, model)
+    optimizer = make_optimizer(model, train_cfg)
+    sampler = make_sampler(cfg, data, "finetune", train_cfg, dist_info)
+    return fit(cfg, "finetune", model, sampler, train_cfg, run_dir, loss=loss, optimizer=optimizer, logger=logger,
+               dist_info=dist_info, progress=progress)
 
-    model_cfg, action_dim_from = _stage_model_cfg(cfg, data, model_cfg)
-    use_ema = bool(cfg.finetune.get("use_ema", True))
-    model = builders.make_model(model_cfg, init_from=init_from, use_ema=use_ema, demo_actions=data.demo_actions,
-                                seed=cfg.seed, action_dim_from=action_dim_from, device=stage_device(cfg, dist_info),
-                                demo_states=getattr(data, "demo_states", None),
-                                init_from_reinit=list(cfg.get("init_from_reinit") or []))
-    tc = train_config(cfg.finetune, cfg.seed)
-    frac = float(cfg.finetune.get("demo_fraction", 1.0))
-    micro = tc.micro_batch_size(dist_info.world_size)  # batch_size is global: each process samples its share
-    sampler = _sized(data.sampler("mixed" if frac < 1.0 else "demo", demo_fraction=frac, batch_size=micro), micro)
-    with timeit("finetune"):
-        res = train(model, sampler, tc, run_dir, name="finetune", logger=logger, dist_info=dist_info,
-                    recipe_config=OmegaConf.to_container(cfg, resolve=True), progress=progress)
-    return res
+
+def save_ema(res, run_dir: Path) -> dict:
+    """The EMA weights of a training result as ``run_dir/model_ema.pt`` (``save``) and ``run_dir/model_ema/``
+    (``save_pretrained``: safetensors + JSON, nothing pickled, the format to share); their paths."""
+    res.sampling_model.save(run_dir / "model_ema.pt")
+    res.sampling_model.save_pretrained(run_dir / "model_ema")
+    return {"model_ema": str(run_dir / "model_ema.pt"), "model_ema_dir": str(run_dir / "model_ema")}
 
 
 def evaluate_model(cfg, model, video_dir: Path | None = None, progress: bool = False):
@@ -353,19 +418,15 @@ def set_threads(cfg) -> None:
 
 
 @contextlib.contextmanager
-def training_run(cfg, utils):
-    """The set-up the pretrain and finetune recipes share, as ``(dist_info, run_dir, logger, data)``.
-
-    The config is validated before anything else; the process group is torn down however
-    the run ends.
-    """
+def distributed(cfg):
+    """The process group of a training recipe (one process without torchrun), as its ``DistInfo``; the
+    torch threads set and the ``timeit`` timings reset first. The group is torn down however the run ends."""
     from jopat_rl.training import cleanup_distributed, init_distributed
 
-    utils.validate(cfg)
     timeit.reset()
     set_threads(cfg)
     dist_info = init_distributed(ddp_backend(cfg))
     try:
-        yield dist_info, utils.make_run_dir(cfg), utils.make_logger(cfg, dist_info), utils.make_data(cfg)
+        yield dist_info
     finally:
         cleanup_distributed()

@@ -23,12 +23,13 @@ def run(cfg) -> dict:
     from jopat_rl.evaluation.parallel import episode_specs, evaluate_parallel, libero_init_state, seed_episode
     from recipes.common import builders, stages
     from recipes.common.report import success_table, write_json
+    from recipes.common.run_dir import make_run_dir
     from recipes.evaluate import utils
 
     utils.validate(cfg)
     stages.set_threads(cfg)
     model = utils.make_model(cfg)  # first: a missing pretrained weight stops the run before any work
-    run_dir = utils.make_run_dir(cfg)
+    run_dir = make_run_dir(cfg)
     factory = utils.make_env_factory(cfg, model)
     task_list = utils.tasks(cfg)
     policy = builders.make_policy(model, seed=cfg.seed)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Callable
 
 from recipes.common import checks
@@ -206,8 +205,3 @@ def tasks(cfg) -> list[str]:
 
     return [f"{s}:{i}" for s in cfg.env.suites.values() for i in range(_suite(s).n_tasks)]
 
-
-def make_run_dir(cfg) -> Path:
-    p = Path(cfg.run_dir)
-    p.mkdir(parents=True, exist_ok=True)
-    return p

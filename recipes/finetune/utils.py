@@ -1,10 +1,7 @@
-"""``make_*`` builders and the config check of the finetuning recipe."""
+"""The config check, the data and the report of the finetuning recipe."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
-from jopat_rl.loggers import make_logger as _make_logger
 from recipes.common import checks, stages
 from recipes.common.recipe_config import Checker
 
@@ -32,16 +29,32 @@ def validate(cfg) -> None:
     c.raise_if_any()
 
 
-def make_logger(cfg, dist_info):
-    return _make_logger(cfg.logger, cfg.run_dir, "finetune") if dist_info.is_main else None
-
-
 def make_data(cfg):
+    """Demonstration buffers (and action-free video ones when ``data.video_tasks``), for ``finetune.batch_size``."""
     bs = cfg.finetune.batch_size
     return stages.make_data(cfg, demos=True, videos=bool(cfg.data.video_tasks), batch_size=bs, progress=cfg.progress)
 
 
-def make_run_dir(cfg) -> Path:
-    p = Path(cfg.run_dir)
-    p.mkdir(parents=True, exist_ok=True)
-    return p
+def evaluate_and_report(cfg, res, data, run_dir, out: dict) -> dict:
+    """The EMA model on the held-out seeds next to the scripted expert and a random policy, the sampled
+    tracks, and the run directory's report (:func:`recipes.common.stages.write_report`)."""
+    model = res.sampling_model
+    results = {"JOPAT (tiny, EMA)": stages.evaluate_model(cfg, model)}
+    expert, rnd = stages.baselines(cfg)
+    results.update({"scripted expert": expert, "random": rnd})
+    metrics = stages.write_report(cfg, run_dir, model, results, {"finetune": res.history},
+                                  extra={"data": data.info, **out}, video=bool(cfg.eval.video))
+    print("\n".join(["", f"finetuned {out['steps']} steps from {cfg.init_from or 'scratch'}:",
+                     *stages.summary_lines(results), "  " + stages.track_summary(metrics["track_metrics"])]))
+    out["results"], out["track_metrics"] = metrics["results"], metrics["track_metrics"]
+    return out
+
+
+def report_training(res, data, run_dir, out: dict) -> dict:
+    """Loss curves and metrics.json of a run without evaluation (``eval.episodes=0`` or non-Meta-World data)."""
+    from recipes.common.report import plot_loss_curves, write_json
+
+    plot_loss_curves({"finetune": res.history}, run_dir / "loss_curves.png")
+    write_json(run_dir / "metrics.json", {**out, "data": data.info})
+    print(f"finetuned {out['steps']} steps; EMA weights in {out['model_ema']}")
+    return out

@@ -1,10 +1,7 @@
-"""``make_*`` builders and the config check of the pretraining recipe."""
+"""The config check and the data of the pretraining recipe."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
-from jopat_rl.loggers import make_logger as _make_logger
 from recipes.common import checks, stages
 from recipes.common.recipe_config import Checker
 
@@ -21,16 +18,7 @@ def validate(cfg) -> None:
     c.raise_if_any()
 
 
-def make_logger(cfg, dist_info):
-    return _make_logger(cfg.logger, cfg.run_dir, "pretrain") if dist_info.is_main else None
-
-
 def make_data(cfg):
+    """The action-free video buffer, built for the global ``pretrain.batch_size``."""
     return stages.make_data(cfg, demos=False, videos=True, batch_size=cfg.pretrain.batch_size,
                             progress=cfg.progress)
-
-
-def make_run_dir(cfg) -> Path:
-    p = Path(cfg.run_dir)
-    p.mkdir(parents=True, exist_ok=True)
-    return p

@@ -1,10 +1,7 @@
-"""``make_*`` builders and the config check of the quickstart (thin wrappers over the package)."""
+"""The config check, the data and the summary of the quickstart (thin wrappers over the package)."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
-from jopat_rl.loggers import make_logger as _make_logger
 from recipes.common import checks, stages
 from recipes.common.recipe_config import Checker
 
@@ -22,16 +19,31 @@ def validate(cfg) -> None:
     c.raise_if_any()
 
 
-def make_logger(cfg):
-    return _make_logger(cfg.logger, cfg.run_dir, "quickstart")
-
-
 def make_data(cfg):
+    """Demonstrations and action-free videos, in buffers built for the larger of the two stages' batches."""
     bs = max(cfg.pretrain.batch_size, cfg.finetune.batch_size)
     return stages.make_data(cfg, batch_size=bs, progress=cfg.progress)
 
 
-def make_run_dir(cfg) -> Path:
-    p = Path(cfg.run_dir)
-    p.mkdir(parents=True, exist_ok=True)
-    return p
+def finish(cfg, run_dir, metrics: dict, results: dict, logger, wall: float) -> dict:
+    """``metrics.json`` with the wall time, the success rates logged, and the printed summary."""
+    from recipes.common.report import write_json
+
+    metrics["wall_time_s"] = round(wall, 1)
+    write_json(run_dir / "metrics.json", metrics)
+    if logger is not None:
+        for name, r in results.items():
+            logger.log_scalar(f"eval/success_rate/{name.split()[0].lower()}", r.success_rate, step=0)
+    lines = [
+        "",
+        "=" * 78,
+        f"JOPAT quickstart: {cfg.data.task}, held-out seeds {list(cfg.eval.seeds)}, "
+        f"max {cfg.eval.max_steps} steps per episode",
+        *stages.summary_lines(results),
+        f"  {stages.track_summary(metrics['track_metrics'])}",
+        f"  wall time {wall / 60:.1f} min; run dir {run_dir}/ (metrics.json, loss_curves.png, success_table.md, "
+        f"tracks_heldout.png, track_error.png, rollout.mp4)",
+        "=" * 78,
+    ]
+    print("\n".join(lines))
+    return metrics
