@@ -1,8 +1,8 @@
 # The multi-task Meta-World benchmark (paper Table 3 layout): one task-conditioned model per arm and
 # training seed, every arm under the same data and compute budget (docs/recipes.md, docs/results.md).
-#   python -m recipes.ablate.main                       # the whole benchmark (hours on 2 CPU cores)
+#   python -m recipes.ablate.main                       # the whole benchmark (a long run)
 #   python -m recipes.ablate.main seeds=[0]             # one training seed per arm
-#   python -m recipes.ablate.main --smoke               # the pipeline in about a minute
+#   python -m recipes.ablate.main --smoke               # the pipeline on tiny data
 # Resumable: training resumes from its checkpoints and every evaluated chunk of episodes is written
 # atomically, so the same command continues a killed run. Several processes running the same command
 # share the work: each (arm, seed) is claimed with a lock file.

@@ -1,8 +1,8 @@
 """The multi-task Meta-World benchmark: every arm x training seed, trained and evaluated under one budget.
 
-    python -m recipes.ablate.main                          # all arms, 3 training seeds (hours on 2 cores)
+    python -m recipes.ablate.main                          # all arms, 3 training seeds (a long run)
     python -m recipes.ablate.main seeds=[0] eval.episodes=10
-    python -m recipes.ablate.main --smoke                  # the pipeline in about a minute
+    python -m recipes.ablate.main --smoke                  # the pipeline on tiny data
     python -m recipes.ablate.main report_only=true         # the report of what is on disk, nothing run
 
 Each (arm, training seed) trains one task-conditioned model on the demonstrations of every task

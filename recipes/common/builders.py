@@ -37,7 +37,7 @@ if TYPE_CHECKING:
 
 __all__ = ["MemoSource", "MetaWorldData", "make_metaworld_source", "make_metaworld_data", "make_model",
            "make_eval_env_factory", "make_policy", "make_synthetic_sampler", "evaluate_baselines",
-           "held_out_window", "held_out_windows"]
+           "held_out_windows"]
 
 
 class MemoSource:
@@ -320,14 +320,6 @@ def held_out_windows(task: str, camera: str, image_size: int, grid_size: int, st
         samples["seed"] = torch.full(samples.batch_size, int(seed))
         parts.append(samples)
     return torch.cat(parts)
-
-
-def held_out_window(task: str, camera: str, image_size: int, grid_size: int, steps: int, seed: int,
-                    work_dir: str | os.PathLike, anchor: int = 10, *, spec: WindowSpec) -> TensorDict:
-    """One window of ``spec`` (with ground-truth tracks and visibility) of a held-out-seed expert episode:
-    the one at step ``anchor`` (the last one of a shorter episode)."""
-    samples = held_out_windows(task, camera, image_size, grid_size, steps, [seed], work_dir, spec=spec)
-    return samples[min(anchor, samples.batch_size[0] - 1)]
 
 
 def make_synthetic_sampler(model_cfg: JOPATConfig, num_samples: int, batch_size: int, seed: int = 0,

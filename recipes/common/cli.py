@@ -13,7 +13,7 @@ from pathlib import Path
 
 
 def translate_argv(argv: list[str] | None = None) -> None:
-    """``--smoke`` selects ``smoke.yaml`` (the small config a test runs in about a minute)."""
+    """``--smoke`` selects ``smoke.yaml`` (the small config the tests run)."""
     argv = sys.argv if argv is None else argv
     if "--smoke" in argv:
         argv.remove("--smoke")

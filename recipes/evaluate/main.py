@@ -19,8 +19,7 @@ def run(cfg) -> dict:
     from omegaconf import OmegaConf
 
     from jopat_rl.atomic import atomic_write_text
-    from jopat_rl.evaluation import evaluate
-    from jopat_rl.evaluation.parallel import episode_specs, evaluate_parallel, libero_init_state, seed_episode
+    from jopat_rl.evaluation.parallel import episode_specs
     from recipes.common import builders, stages
     from recipes.common.report import success_table, write_json
     from recipes.common.run_dir import make_run_dir
@@ -33,17 +32,7 @@ def run(cfg) -> dict:
     factory = utils.make_env_factory(cfg, model)
     task_list = utils.tasks(cfg)
     policy = builders.make_policy(model, seed=cfg.seed)
-    if cfg.eval.video:
-        max_steps = cfg.env.get("max_steps") or 200
-        report = evaluate(policy, factory, episodes=cfg.eval.episodes, seeds=list(cfg.eval.seeds), tasks=task_list,
-                          num_envs=cfg.eval.num_envs, parallel=False, progress=True,
-                          frames_per_batch=int(max_steps), video_dir=run_dir / "videos")
-    else:
-        report = evaluate_parallel(policy, utils.episodes(cfg, task_list), factory,
-                                   num_workers=int(cfg.eval.num_workers),
-                                   begin_episode=libero_init_state if cfg.env.kind == "libero" else seed_episode,
-                                   results_path=run_dir / "episodes.jsonl", run_id=utils.run_identity(cfg, model),
-                                   progress=True)
+    report = utils.evaluate_policy(cfg, policy, factory, task_list, model, run_dir)
     rows = {f"JOPAT {t}": r for t, r in report.results.items()}
     if cfg.env.kind == "metaworld" and cfg.eval.baselines:
         # the expert plays the first eval.baseline_episodes of JOPAT's own episodes (same layouts, paired)

@@ -205,3 +205,20 @@ def tasks(cfg) -> list[str]:
 
     return [f"{s}:{i}" for s in cfg.env.suites.values() for i in range(_suite(s).n_tasks)]
 
+
+
+def evaluate_policy(cfg, policy, factory, task_list: list[str], model, run_dir):
+    """The :class:`~jopat_rl.evaluation.EvalReport` of ``policy`` on ``task_list``: the parallel evaluator
+    (``eval.num_workers`` simulator processes, every episode appended to ``run_dir/episodes.jsonl``, resumed on
+    a rerun), or with ``eval.video`` the in-process collector path, which records videos of its envs."""
+    from jopat_rl.evaluation import evaluate
+    from jopat_rl.evaluation.parallel import evaluate_parallel, libero_init_state, seed_episode
+
+    if cfg.eval.video:
+        max_steps = cfg.env.get("max_steps") or 200
+        return evaluate(policy, factory, episodes=cfg.eval.episodes, seeds=list(cfg.eval.seeds), tasks=task_list,
+                        num_envs=cfg.eval.num_envs, parallel=False, progress=True,
+                        frames_per_batch=int(max_steps), video_dir=run_dir / "videos")
+    return evaluate_parallel(policy, episodes(cfg, task_list), factory, num_workers=int(cfg.eval.num_workers),
+                             begin_episode=libero_init_state if cfg.env.kind == "libero" else seed_episode,
+                             results_path=run_dir / "episodes.jsonl", run_id=run_identity(cfg, model), progress=True)

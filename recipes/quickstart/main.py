@@ -1,7 +1,7 @@
 """JOPAT quickstart: collect -> ground-truth tracks -> pretrain on video -> finetune -> evaluate -> report.
 
-    python -m recipes.quickstart.main                 # default config (wall times: docs/results.md)
-    python -m recipes.quickstart.main --smoke         # whole pipeline in about a minute
+    python -m recipes.quickstart.main                 # default config (its results: docs/results.md)
+    python -m recipes.quickstart.main --smoke         # the whole pipeline on tiny data
     python -m recipes.quickstart.main finetune.steps=3000 eval.episodes=25 run_dir=runs/qs_long
 """
 

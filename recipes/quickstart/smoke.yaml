@@ -1,4 +1,4 @@
-# Whole quickstart pipeline in about a minute (tests/test_recipes_quickstart.py): tiny data,
+# The whole quickstart pipeline on tiny data (tests/test_recipes_smoke.py):
 # a few steps, two evaluation episodes. The numbers it prints mean nothing.
 defaults:
   - config
