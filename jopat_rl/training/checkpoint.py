@@ -269,8 +269,15 @@ def init_from_checkpoint(model: nn.Module, path: str | os.PathLike, *, reinit=()
         state = payload["state_dict"]
     else:
         state = payload["ema"]["state"] if use_ema and payload.get("ema") else payload["model"]
-    saved, own = payload.get("config") or {}, base.cfg.to_dict()
-    fresh_task = saved.get("task_conditioning", "none") == "none" and own["task_conditioning"] != "none"
+    saved = payload.get("config") or {}
+    fresh_task = saved.get("task_conditioning", "none") == "none" and base.cfg.task_conditioning != "none"
+    _check_init_config(saved, base.cfg.to_dict(), reinit, fresh_task, where)
+    return _load_init_state(base, state, reinit, fresh_task, str(path), where)
+
+
+def _check_init_config(saved: dict, own: dict, reinit, fresh_task: bool, where: str) -> None:
+    """Refuse a checkpoint written for another model config (naming the fields), but for the fields the
+    re-initialised groups (and a fresh task encoder) may change."""
     allowed = set().union(*(_REINIT_FIELDS[g] for g in reinit)) if reinit else set()
     if fresh_task:
         allowed |= _REINIT_FIELDS["task"]
@@ -287,6 +294,10 @@ def init_from_checkpoint(model: nn.Module, path: str | os.PathLike, *, reinit=()
         listed = ", ".join(f"{k}: checkpoint {a!r} vs model {b!r}" for k, (a, b) in list(diff.items())[:6])
         raise ValueError(f"{where}: the checkpoint was written for another model config ({listed}); nothing was loaded")
 
+
+def _load_init_state(base: nn.Module, state: dict, reinit, fresh_task: bool, source: str, where: str) -> InitReport:
+    """Load ``state`` into ``base`` strictly but for the skipped groups (which keep their initialisation)
+    and the widened fusion layer of a fresh task encoder (the checkpoint's columns, zeros for the task's)."""
     skip = tuple(p for g in reinit for p in REINIT_GROUPS[g]) + (REINIT_GROUPS["task"] if fresh_task else ())
     kept = lambda k: not k.startswith(FROZEN_PREFIX) and not k.startswith(skip)  # noqa: E731
     mine = {k: v for k, v in base.state_dict().items() if not k.startswith(FROZEN_PREFIX)}
@@ -297,7 +308,7 @@ def init_from_checkpoint(model: nn.Module, path: str | os.PathLike, *, reinit=()
                    if theirs[k].shape[0] != mine[k].shape[0] or theirs[k].shape[1] > mine[k].shape[1]]
     load = check_state_matches(mine, theirs, where, kept, shape_exempt=widen, problems=unwidenable)
     new = {k: theirs[k] for k in load - widen}
-    report = InitReport(source=str(path), loaded=sorted(load - widen))
+    report = InitReport(source=source, loaded=sorted(load - widen))
     for k in widen:
         w = torch.zeros_like(mine[k])
         w[:, : theirs[k].shape[1]] = theirs[k]
