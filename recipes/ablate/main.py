@@ -1,8 +1,8 @@
 """The multi-task Meta-World benchmark: every arm x training seed, trained and evaluated under one budget.
 
-    python -m recipes.ablate.main                          # all arms, 3 training seeds (hours on 2 cores)
+    python -m recipes.ablate.main                          # all arms, 3 training seeds (a long run)
     python -m recipes.ablate.main seeds=[0] eval.episodes=10
-    python -m recipes.ablate.main --smoke                  # the pipeline in about a minute
+    python -m recipes.ablate.main --smoke                  # the pipeline on tiny data
     python -m recipes.ablate.main report_only=true         # the report of what is on disk, nothing run
 
 Each (arm, training seed) trains one task-conditioned model on the demonstrations of every task
@@ -144,12 +144,13 @@ def run_baselines(cfg, run_dir: Path) -> None:
 def run(cfg) -> dict:
     from recipes.ablate import report, utils
     from recipes.common import stages
+    from recipes.common.run_dir import make_run_dir
 
     cfg = utils.prepare(cfg)  # fills model.task_names, which the model check needs
     utils.validate(cfg)
     timeit.reset()
     stages.set_threads(cfg)
-    run_dir = utils.make_run_dir(cfg)
+    run_dir = make_run_dir(cfg)
     t0 = time.perf_counter()
     print(f"[ablate] {len(cfg.arms)} arms x {len(cfg.seeds)} training seeds on {len(utils.tasks(cfg))} tasks, "
           f"{cfg.eval.episodes} episodes per task; results under {run_dir}/", flush=True)
