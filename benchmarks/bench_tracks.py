@@ -83,8 +83,7 @@ def bench_windows(size=224, T=60, horizon=19, grid=25, checkpoint=None, repo_dir
     import numpy as np
 
     from jopat_rl import JOPATConfig
-    from jopat_rl.data.track_cache import window_tracks
-    from jopat_rl.data.windows import WindowSpec, anchor_steps
+    from jopat_rl.data.windows import WindowSpec, anchor_steps, compute_window_tracks
     from jopat_rl.tracks.cotracker import CoTrackerTracker
     from jopat_rl.tracks.grid import query_grid
     from jopat_rl.tracks.lucas_kanade import LucasKanadeTracker
@@ -119,12 +118,12 @@ def bench_windows(size=224, T=60, horizon=19, grid=25, checkpoint=None, repo_dir
     print(f"{'tracker':58s} {'s/episode':>10s} {'tracks/s':>10s} {'calls':>6s} {'vs LK':>7s}")
     base = None
     for name, trk in runs:
-        window_tracks(frames[: horizon + 2], trk, q, spec, anchors[:1])  # warm-up
+        compute_window_tracks(frames[: horizon + 2], trk, q, spec, anchors[:1], batched=True)  # warm-up
         times = []
         for _ in range(1 if base is None else reps):  # LK once (slow); the adapter rows: best of `reps`
             calls0 = getattr(getattr(trk, "t", trk), "calls", None)
             t0 = time.perf_counter()
-            window_tracks(frames, trk, q, spec, anchors)
+            compute_window_tracks(frames, trk, q, spec, anchors, batched=True)
             if device != "cpu" and torch.cuda.is_available():
                 torch.cuda.synchronize()
             times.append(time.perf_counter() - t0)

@@ -6,6 +6,10 @@ target's own folder (so the rename stays on one filesystem), are flushed and fsy
 published with one ``os.replace``; the folder is fsynced so the rename itself is durable. On any
 error the temp file is removed and the target is left as it was.
 
+What a killed writer leaves behind (a ``.tmp-*`` entry of a cache, a checkpoint's ``.ckpt_*.tmp``) is
+removed by :func:`sweep_stale_temps`, the one sweeper the track cache, the latent cache and the
+checkpoint manager share.
+
 A folder that must appear whole (a ``save_pretrained`` model directory) goes through
 :func:`atomic_directory`: its files are written into a temp folder beside it, fsynced, and the
 folder is renamed into place, so a killed writer leaves at most a hidden ``.<name>.*.tmp`` folder,
@@ -28,7 +32,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
 
-__all__ = ["atomic_write", "atomic_write_text", "atomic_torch_save", "atomic_directory", "pid_alive"]
+__all__ = ["atomic_write", "atomic_write_text", "atomic_torch_save", "atomic_directory", "pid_alive",
+           "sweep_stale_temps", "temp_owner"]
 
 
 @contextlib.contextmanager
@@ -129,3 +134,41 @@ def pid_alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+def temp_owner(path: Path) -> int | None:
+    """The writer's pid in a cache temp name ``.tmp-<what>-<pid>-<hex>`` (``None``: the name holds none).
+
+    >>> temp_owner(Path(".tmp-episode_000003-4242-1a2b3c4d")), temp_owner(Path(".tmp-x"))
+    (4242, None)
+    """
+    try:
+        return int(path.name.split("-")[2])
+    except (IndexError, ValueError):
+        return None
+
+
+def sweep_stale_temps(folder: str | os.PathLike, pattern: str = ".tmp-*", owner=temp_owner) -> int:
+    """Delete the temp files and folders matching ``pattern`` in ``folder`` that no live writer owns; return
+    how many. ``owner(path)`` gives a temp's writer pid: this process's own temps and those of a live
+    process are kept, a dead writer's (or one whose name holds no pid, ``None``) are removed.
+
+    >>> import tempfile
+    >>> d = Path(tempfile.mkdtemp())
+    >>> _ = (d / ".tmp-a-999999999-00").write_text(""), (d / f".tmp-b-{os.getpid()}-00").mkdir()
+    >>> sweep_stale_temps(d), sorted(p.name.split("-")[1] for p in d.iterdir())
+    (1, ['b'])
+    """
+    import shutil
+
+    n = 0
+    for p in Path(folder).glob(pattern):
+        pid = owner(p)
+        if pid == os.getpid() or (pid is not None and pid_alive(pid)):
+            continue
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+        n += 1
+    return n

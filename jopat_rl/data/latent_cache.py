@@ -71,8 +71,8 @@ from tensordict import MemoryMappedTensor
 from torch import nn
 
 from jopat_rl import keys as K
-from jopat_rl.atomic import atomic_write_text, pid_alive
-from jopat_rl.hashing import module_sha256
+from jopat_rl.atomic import atomic_write_text, sweep_stale_temps
+from jopat_rl.hashing import module_sha256, to_jsonable
 
 __all__ = ["LatentCache", "build_latent_cache", "encoder_identity", "frames_fingerprint", "cache_key",
            "attach_latent_cache", "latent_cache_enabled"]
@@ -84,16 +84,6 @@ _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 
 # --- the key ----------------------------------------------------------------------------------------
-def _jsonable(v):
-    if isinstance(v, (str, int, float, bool)) or v is None:
-        return v
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    return repr(v)
-
-
 def _module_config(m: nn.Module) -> dict:
     """The settings that change what ``m`` computes beyond its tensors: public scalar attributes
     (``downsample``, ``scaling_factor``) and diffusers/transformers ``config`` objects of ``m`` and
@@ -105,7 +95,7 @@ def _module_config(m: nn.Module) -> dict:
         if cfg is not None and not isinstance(cfg, (int, float, str, bool)):
             d = cfg.to_dict() if hasattr(cfg, "to_dict") else dict(cfg)
             out[f"config:{name}"] = {k: v for k, v in d.items() if not str(k).startswith("_")}
-    return _jsonable(out)
+    return to_jsonable(out)
 
 
 def encoder_identity(encoder: nn.Module) -> dict:
@@ -211,16 +201,7 @@ class LatentCache:
 
     def clean_stale(self) -> int:
         """Delete ``.tmp-*`` files left by dead writers; return how many."""
-        n = 0
-        for p in self.folder.glob(".tmp-*"):
-            try:
-                pid = int(p.name.split("-")[2])
-            except (IndexError, ValueError):
-                pid = -1
-            if pid != os.getpid() and (pid < 0 or not pid_alive(pid)):
-                p.unlink(missing_ok=True)
-                n += 1
-        return n
+        return sweep_stale_temps(self.folder)
 
 
 def _encode(encoder: nn.Module, x: torch.Tensor, device: torch.device, dtype: torch.dtype) -> torch.Tensor:

@@ -60,8 +60,6 @@ Example:
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import hashlib
 import json
 import logging
 import os
@@ -74,149 +72,28 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-from jopat_rl import keys as K
-from jopat_rl.atomic import atomic_write_text, pid_alive
+from jopat_rl.atomic import atomic_write_text, sweep_stale_temps
 from jopat_rl.config import JOPATConfig
+from jopat_rl.data.track_cache_key import (  # noqa: F401  (re-exported: the cache's key is part of its API)
+    _key_diff,
+    key_digest,
+    recipe_cache_dir,
+    recipe_source_name,
+    source_fingerprint,
+    track_cache_key,
+)
 from jopat_rl.data.windows import ShortEpisodeError, WindowSpec, anchor_steps, compute_window_tracks
-from jopat_rl.hashing import sha256_file
-from jopat_rl.tracks.base import tracker_cache_key
 from jopat_rl.tracks.grid import query_grid
 
 __all__ = ["TrackCache", "extract_tracks", "merge_caches", "parse_shard", "main", "CacheKeyMismatchError",
            "make_tracker", "track_cache_key", "recipe_source_name", "source_fingerprint", "key_digest", "CACHE_KEY_FILE"]
 
 CACHE_KEY_FILE = "cache_key.json"
-KEY_VERSION = 2  # bump when the entry layout or the meaning of a key field changes
-_EDGE_BYTES = 1 << 20  # video files: hash the first and last MiB (plus the size), not gigabytes
 
 
 class CacheKeyMismatchError(ValueError):
     """A track cache was written for another source, camera, tracker, grid or window spec."""
 
-
-def _sha256(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
-
-
-def _lerobot_fingerprint(source) -> dict:
-    """Root, cameras, size and content of a local LeRobot dataset: the metadata files' bytes
-    (``meta/info.json``, tasks, ``meta/episodes/**``: episode lengths, timestamps, per-episode stats)
-    and the size of every data and video file (a re-encoded video changes its size)."""
-    root = Path(source.root).resolve()
-    meta = {str(p.relative_to(root)): sha256_file(p) for p in sorted((root / "meta").rglob("*")) if p.is_file()}
-    if "meta/info.json" not in meta:
-        raise FileNotFoundError(f"{root}: no meta/info.json; the track cache cannot fingerprint this dataset")
-    files = {str(p.relative_to(root)): p.stat().st_size for sub in ("data", "videos", "images")
-             for p in sorted((root / sub).rglob("*")) if p.is_file()}
-    cams = getattr(source, "camera_keys", None) or [source.camera_key]
-    return {"kind": "lerobot", "repo_id": str(source.repo_id), "root": str(root), "cameras": list(cams),
-            "size": _size(source), "meta": meta, "files": _sha256(json.dumps(files, sort_keys=True).encode())}
-
-
-def _size(source):
-    size = getattr(source, "size", None)
-    return None if size is None else [int(x) for x in size]
-
-
-def _frames_fingerprint(source) -> dict:
-    """Any other source: the class, its size, and a hash of every episode's frames (a full pass;
-    fine for the in-memory sources this fallback is for)."""
-    h = hashlib.sha256()
-    for e in source.episode_ids():
-        px = source.load(e).data["pixels"]
-        h.update(f"{e}:{tuple(px.shape)}:{px.dtype}".encode())
-        h.update(px.contiguous().numpy().tobytes())
-    return {"kind": f"{type(source).__module__}.{type(source).__qualname__}", "size": _size(source),
-            "frames": h.hexdigest()}
-
-
-def source_fingerprint(source) -> dict:
-    """A JSON-able description of everything in ``source`` that the tracks depend on.
-
-    ``source.cache_fingerprint()`` when the source defines it; a wrapper with a ``.source``
-    (``MemoSource``) is looked through; then by kind: a LeRobot dataset (root, cameras, size,
-    metadata and file sizes, see :func:`_lerobot_fingerprint`), a video folder (each file's name,
-    size and edge hash), a Meta-World expert source (its task, episodes, steps, camera, size, seed and
-    noise: the simulator is deterministic in these), and otherwise the frames themselves.
-
-    >>> import torch
-    >>> from tensordict import TensorDict
-    >>> from jopat_rl.data.sources import EpisodeListSource
-    >>> ep = lambda v: TensorDict({"pixels": torch.full((3, 3, 4, 4), v, dtype=torch.uint8)}, [3])
-    >>> a, b = source_fingerprint(EpisodeListSource([ep(0)])), source_fingerprint(EpisodeListSource([ep(1)]))
-    >>> a == b, a == source_fingerprint(EpisodeListSource([ep(0)]))
-    (False, True)
-    """
-    if hasattr(source, "cache_fingerprint"):
-        return source.cache_fingerprint()
-    inner = getattr(source, "source", None)
-    if inner is not None and hasattr(inner, "episode_ids"):
-        return source_fingerprint(inner)
-    if hasattr(source, "repo_id") and hasattr(source, "root"):
-        return _lerobot_fingerprint(source)
-    if hasattr(source, "files") and hasattr(source, "folder"):
-        files = [[p.name, p.stat().st_size, sha256_file(p, _EDGE_BYTES)] for p in source.files]
-        return {"kind": "video_folder", "folder": str(Path(source.folder).resolve()), "size": _size(source),
-                "fps": getattr(source, "fps", None), "files": files}
-    if type(source).__name__ == "MetaWorldExpertSource":
-        return {"kind": "metaworld_expert", **{k: getattr(source, k) for k in ("task", "num_episodes", "steps",
-                                                                               "camera", "seed", "noise")},
-                "size": _size(source)}
-    return _frames_fingerprint(source)
-
-
-def track_cache_key(source, tracker, spec: WindowSpec, grid_size: int, margin: int | None = None) -> dict:
-    """The key a track cache of ``source`` x ``tracker`` x grid x ``spec`` is stored under (JSON-able)."""
-    return json.loads(json.dumps({
-        "version": KEY_VERSION, "source": source_fingerprint(source), "tracker": tracker_cache_key(tracker),
-        "grid_size": int(grid_size), "margin": margin, "window": dataclasses.asdict(spec)}))
-
-
-def recipe_source_name(kind: str, ident: str) -> str:
-    """The ``<name>`` of a recipe's track-cache folder: a LeRobot ``repo_id`` with ``/`` as ``_``, or a
-    video folder's own name. The recipes and the track-cache command's ``--work-dir`` both use it.
-
-    >>> recipe_source_name("lerobot", "lerobot/svla_so101_pickplace"), recipe_source_name("video_folder", "/d/clips")
-    ('lerobot_svla_so101_pickplace', 'clips')
-    """
-    if kind == "lerobot":
-        return str(ident).replace("/", "_")
-    if kind in ("video_folder", "libero_hdf5"):  # the folder (or the first file) of the data
-        return Path(ident).name
-    raise ValueError(f"recipe track caches exist for lerobot, video_folder and libero_hdf5 sources, not kind={kind!r}")
-
-
-def recipe_cache_dir(work_dir, kind: str, name: str, source, tracker, spec: WindowSpec, grid_size: int,
-                     key: dict | None = None) -> Path:
-    """The track-cache folder the recipes read for ``source``: ``work_dir/tracks/<kind>_<name>_<size>px_g<grid>_<digest
-    of the content key>``. ``tracker=None`` is the source's default tracker. The track-cache command's
-    ``--work-dir`` writes there too, so tracks extracted ahead of time (sharded) are the ones a recipe finds.
-    ``key`` is ``track_cache_key(source, tracker, spec, grid_size)`` when the caller has computed it already
-    (it fingerprints the source's content: worth doing once)."""
-    tracker = tracker if tracker is not None else source.default_tracker()
-    size = _size(source)
-    key = key if key is not None else track_cache_key(source, tracker, spec, grid_size)
-    px = f"{size[0]}px" if size else "native"
-    return Path(work_dir) / "tracks" / f"{kind}_{name}_{px}_g{int(grid_size)}_{key_digest(key)}"
-
-
-def key_digest(key: dict, n: int = 16) -> str:
-    """Short SHA-256 of a key (folder names: caches for different keys can live side by side).
-
-    >>> key_digest({"a": 1}) == key_digest({"a": 1}) != key_digest({"a": 2})
-    True
-    """
-    return _sha256(json.dumps(key, sort_keys=True).encode())[:n]
-
-
-def _key_diff(old, new, prefix="") -> list[str]:
-    """Dotted paths of the fields where two keys differ."""
-    if isinstance(old, dict) and isinstance(new, dict):
-        out = []
-        for k in sorted(set(old) | set(new), key=str):
-            out += _key_diff(old.get(k), new.get(k), f"{prefix}{k}.")
-        return out
-    return [] if old == new else [prefix.rstrip(".")]
 
 log = logging.getLogger(__name__)
 
@@ -268,16 +145,7 @@ class TrackCache:
 
     def clean_stale(self) -> int:
         """Delete ``.tmp-*`` folders left by dead writers; return how many."""
-        n = 0
-        for p in self.root.glob(".tmp-*"):
-            try:
-                pid = int(p.name.split("-")[2])
-            except (IndexError, ValueError):
-                pid = -1
-            if pid != os.getpid() and (pid < 0 or not pid_alive(pid)):
-                shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
-                n += 1
-        return n
+        return sweep_stale_temps(self.root)
 
     def write(self, episode_id: int, td: TensorDict) -> bool:
         """Atomically publish ``td`` as the entry of ``episode_id``; False if it already existed."""
@@ -387,7 +255,7 @@ def extract_tracks(source, cache_root: str | os.PathLike, tracker=None, *, spec:
             continue
         px = ep.data["pixels"]
         q = query_grid(px.shape[-1], px.shape[-2], grid_size, margin)
-        win = window_tracks(ep.track_frames, tracker, q, spec, anchors, episode=e)
+        win = compute_window_tracks(ep.track_frames, tracker, q, spec, anchors, episode=e, batched=True)
         td = TensorDict({"windows": win, "queries": q, "num_frames": torch.tensor(T),
                          "episode": torch.tensor(int(e))}, [])
         if cache.write(e, td):
@@ -396,30 +264,6 @@ def extract_tracks(source, cache_root: str | os.PathLike, tracker=None, *, spec:
         if delay_s:
             time.sleep(delay_s)
     return stats
-
-
-def window_tracks(frames, tracker, queries, spec: WindowSpec, anchors, episode="?") -> TensorDict:
-    """The tracks of every anchor's window: ``tracker.track_windows`` when the tracker batches
-    windows (CoTracker3: one model call covers many anchors), else one call per anchor
-    (:func:`~jopat_rl.data.windows.compute_window_tracks`). Same TensorDict either way."""
-    if not hasattr(tracker, "track_windows"):
-        return compute_window_tracks(frames, tracker, queries, spec, anchors, episode=episode)
-    T, Hp = len(frames), spec.track_horizon
-    res = tracker.track_windows(frames, queries, anchors, Hp)  # [n, Hp + 1, N, 2] incl. the reference frame
-    n, N = len(anchors), queries.shape[0]
-    if tuple(res.tracks.shape) != (n, Hp + 1, N, 2) or tuple(res.visibility.shape) != (n, Hp + 1, N):
-        raise ValueError(f"{tracker.name}.track_windows: expected tracks [{n}, {Hp + 1}, {N}, 2] and visibility "
-                         f"[{n}, {Hp + 1}, {N}], got {tuple(res.tracks.shape)} and {tuple(res.visibility.shape)}")
-    valid = (T - 1 - anchors).clamp(max=Hp)  # tracked future steps per anchor
-    if (valid < 1).any():
-        raise ShortEpisodeError(f"episode {episode}: an anchor has no future frame (T={T})")
-    steps = torch.arange(1, Hp + 1)
-    src = torch.minimum(steps[None], valid[:, None])  # steps past the end repeat the last tracked one
-    idx = src[:, :, None].expand(n, Hp, N)
-    tracks = res.tracks.gather(1, idx[..., None].expand(n, Hp, N, 2))
-    vis = res.visibility.gather(1, idx)
-    mask = steps[None] <= valid[:, None]
-    return TensorDict({K.TRACKS: tracks, K.VISIBILITY: vis, K.TRACK_MASK: mask, "step": anchors.clone()}, [n])
 
 
 def merge_caches(dst: str | os.PathLike, *srcs: str | os.PathLike) -> list[int]:

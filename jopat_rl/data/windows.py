@@ -155,17 +155,22 @@ def window_indices(num_frames: int, spec: WindowSpec, anchors: torch.Tensor | No
 
 def compute_window_tracks(frames, tracker: Callable, queries: torch.Tensor, spec: WindowSpec,
                           anchors: torch.Tensor | None = None, episode: str | int = "?",
-                          progress: Callable[[int], None] | None = None) -> TensorDict:
-    """Run ``tracker(frames[t : t+H_p+1], queries)`` for every anchor ``t``.
+                          progress: Callable[[int], None] | None = None, batched: bool = False) -> TensorDict:
+    """The tracks of every anchor ``t``'s window ``frames[t : t+H_p+1]``.
 
     ``frames`` is anything sliceable along time that the tracker accepts (uint8 ``[T, 3, H, W]``
     for image trackers, a list of ``SimFrame`` for the simulator tracker). Returns a TensorDict
     ``[n]`` with ``tracks`` ``[n, H_p, N, 2]``, ``visibility`` ``[n, H_p, N]``, ``track_mask`` ``[n, H_p]``
-    and ``step`` ``[n]``; steps past the episode end repeat the last tracked step.
+    and ``step`` ``[n]``; steps past the episode end repeat the last tracked step. One
+    ``tracker(window, queries)`` call per anchor, or, with ``batched=True`` and a tracker that has
+    ``track_windows`` (CoTracker3: one model call covers many anchors), one call for all of them:
+    the same TensorDict either way.
     """
     T = len(frames)
     if anchors is None:
         anchors = anchor_steps(T, spec, episode)
+    if batched and hasattr(tracker, "track_windows"):
+        return _batched_window_tracks(frames, tracker, queries, spec, anchors, episode)
     Hp = spec.track_horizon
     n, N = len(anchors), queries.shape[0]
     tracks = torch.empty(n, Hp, N, 2)
@@ -182,6 +187,26 @@ def compute_window_tracks(frames, tracker: Callable, queries: torch.Tensor, spec
         mask[i] = torch.arange(Hp) < valid
         if progress is not None:
             progress(1)
+    return TensorDict({K.TRACKS: tracks, K.VISIBILITY: vis, K.TRACK_MASK: mask, "step": anchors.clone()}, [n])
+
+
+def _batched_window_tracks(frames, tracker, queries, spec: WindowSpec, anchors, episode) -> TensorDict:
+    """:func:`compute_window_tracks` through ``tracker.track_windows`` (reference frame included)."""
+    T, Hp = len(frames), spec.track_horizon
+    res = tracker.track_windows(frames, queries, anchors, Hp)  # [n, Hp + 1, N, 2] incl. the reference frame
+    n, N = len(anchors), queries.shape[0]
+    if tuple(res.tracks.shape) != (n, Hp + 1, N, 2) or tuple(res.visibility.shape) != (n, Hp + 1, N):
+        raise ValueError(f"{tracker.name}.track_windows: expected tracks [{n}, {Hp + 1}, {N}, 2] and visibility "
+                         f"[{n}, {Hp + 1}, {N}], got {tuple(res.tracks.shape)} and {tuple(res.visibility.shape)}")
+    valid = (T - 1 - anchors).clamp(max=Hp)  # tracked future steps per anchor
+    if (valid < 1).any():
+        raise ShortEpisodeError(f"episode {episode}: an anchor has no future frame (T={T})")
+    steps = torch.arange(1, Hp + 1)
+    src = torch.minimum(steps[None], valid[:, None])  # steps past the end repeat the last tracked one
+    idx = src[:, :, None].expand(n, Hp, N)
+    tracks = res.tracks.gather(1, idx[..., None].expand(n, Hp, N, 2))
+    vis = res.visibility.gather(1, idx)
+    mask = steps[None] <= valid[:, None]
     return TensorDict({K.TRACKS: tracks, K.VISIBILITY: vis, K.TRACK_MASK: mask, "step": anchors.clone()}, [n])
 
 

@@ -26,6 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from jopat_rl.hashing import is_jsonable
+
 __all__ = ["TrackResult", "PointTracker", "as_hwc_uint8", "check_queries", "in_frame", "tracker_cache_key"]
 
 
@@ -102,17 +104,9 @@ class PointTracker(abc.ABC):
         depends on one overrides this (see :meth:`CoTrackerTracker.cache_key
         <jopat_rl.tracks.cotracker.CoTrackerTracker.cache_key>`).
         """
-        params = {k: v for k, v in sorted(vars(self).items()) if not k.startswith("_") and _jsonable(v)}
+        params = {k: v for k, v in sorted(vars(self).items()) if not k.startswith("_") and is_jsonable(v)}
         return {"class": f"{type(self).__module__}.{type(self).__qualname__}", "name": self.name,
                 "params": json.loads(json.dumps(params))}
-
-
-def _jsonable(v) -> bool:
-    try:
-        json.dumps(v)
-    except (TypeError, ValueError):
-        return False
-    return True
 
 
 def tracker_cache_key(tracker) -> dict:

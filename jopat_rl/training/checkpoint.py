@@ -43,7 +43,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from jopat_rl.atomic import atomic_torch_save
+from jopat_rl.atomic import atomic_torch_save, sweep_stale_temps
 from jopat_rl.checkpoint_io import (
     check_config,
     check_plain_data,
@@ -113,12 +113,8 @@ class CheckpointManager:
     def _rotate(self) -> None:
         for p in self.checkpoints()[: -self.keep_last]:
             p.unlink(missing_ok=True)
-        for p in self.directory.glob(".ckpt_*.tmp"):
-            # a temp file from a writer that was killed; ours are renamed before we get here
-            try:
-                p.unlink()
-            except FileNotFoundError:
-                pass
+        # temp files of a writer that was killed (their names hold no pid); ours are renamed before we get here
+        sweep_stale_temps(self.directory, ".ckpt_*.tmp", owner=lambda p: None)
 
     def load(self, path: str | os.PathLike | None = None, model: nn.Module | None = None,
              optimizer: torch.optim.Optimizer | None = None, lr_schedule=None, ema=None,
