@@ -274,7 +274,7 @@ def test_recipe_make_data_serves_cached_latents(tmp_path, one_thread):
     assert data.info["latent_cache"]["computed_shards"] == 1
     batch = data.video.sample()
     assert "future_pixels" not in batch.keys()
-    model = JOPATWorldModel(stages.cfg_model(cfg))
+    model = JOPATWorldModel(stages.data_shapes(cfg))
     storage = data.video.storage
     future = data.store[storage[batch["index"]]["future_pixels_index"]]
     torch.testing.assert_close(batch["future_latent"], model.encode_future(future), atol=1e-5, rtol=0)

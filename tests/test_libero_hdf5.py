@@ -59,7 +59,7 @@ def test_reader_reads_what_h5py_wrote(tmp_path, one_thread):
         assert h["data"].attrs["num_demos"] == 11 and h["data/demo_10"].attrs["num_samples"] == 13
     # the source: ids walk the demos in order, frames come out in the env's upright (180-degree) convention
     src = LiberoHDF5Source(p)
-    assert len(src) == 11 and src.tasks() == ["put the bowl on the plate"]
+    assert len(src) == 11 and src.tasks == ["put the bowl on the plate"]
     ep = src.load(10)
     assert ep.info["task"] == "put the bowl on the plate" and ep.data["action"].shape == (13, 7)
     raw = demos[10]["obs"]["agentview_rgb"]
@@ -382,7 +382,7 @@ def test_libero_hdf5_whole_chain_trains_and_evaluates_with_the_task(tmp_path, on
         path = write_libero_hdf5(tmp_path / "task0_demo.hdf5", [record_libero_demo(env, _scripted_actions(T))],
                                  **libero_task_metadata(SUITE, TASK))
         src = LiberoHDF5Source(path, replay=True, env=env)
-        task = src.tasks()[0]
+        task = src.tasks[0]
         assert task == read_libero_hdf5(path).problem_info["language_instruction"]
         cfg = JOPATConfig.tiny().replace(action_dim=7, task_conditioning="embedding", task_names=(task,))
         spec = WindowSpec.from_config(cfg)

@@ -140,7 +140,7 @@ def test_stage_batch_size_reaches_the_train_config():
 
 # ------------------------------------------------------------------ model.action_dim: from the data
 def _data(action_dim):
-    return builders.MetaWorldData(None, None, torch.zeros(10, action_dim), None, {})
+    return builders.TrainData(None, None, torch.zeros(10, action_dim), None, {})
 
 
 def test_action_dim_is_taken_from_the_data_unless_given():
@@ -148,29 +148,32 @@ def test_action_dim_is_taken_from_the_data_unless_given():
 
     cfg = _cfg("finetune", [])
     assert cfg.model.action_dim is None
-    assert stages.cfg_model(cfg, _data(6)).action_dim == 6  # null: from the demo actions
-    assert stages.cfg_model(cfg, _data(4), preset="paper_architecture").action_dim == 4  # the paper preset's 7 does not win
-    assert stages.cfg_model(_cfg("finetune", ["model.action_dim=6"]), _data(6)).action_dim == 6
+    assert stages.model_config(cfg, _data(6)).action_dim == 6  # null: from the demo actions
+    assert stages.model_config(cfg, _data(4), preset="paper_architecture").action_dim == 4  # the paper preset's 7 does not win
+    assert stages.model_config(_cfg("finetune", ["model.action_dim=6"]), _data(6)).action_dim == 6
     with pytest.raises(RecipeConfigError, match=r"model.action_dim=7, but the data \(data.kind=metaworld\) has "
                                                 r"4-d actions"):
-        stages.cfg_model(_cfg("finetune", ["model.action_dim=7"]), _data(4))
+        stages.model_config(_cfg("finetune", ["model.action_dim=7"]), _data(4))
 
 
-def test_action_dim_of_action_free_windows_comes_from_the_stored_chunks(tmp_path):
+def test_action_dim_of_action_free_windows_comes_from_the_source(tmp_path):
+    """Action-free windows keep the source's action width (their zero ``action_chunk``), and the data says it."""
     from tensordict import TensorDict
 
     from jopat_rl import JOPATConfig
-    from jopat_rl.data.buffers import FrameStore, samples_from_source, window_buffer
+    from jopat_rl.data.builder import DataPart, make_train_data
     from jopat_rl.data.sources import EpisodeListSource
     from jopat_rl.data.windows import WindowSpec
     from recipes.common import stages
 
-    ep = TensorDict({"pixels": torch.zeros(8, 3, 8, 8, dtype=torch.uint8), "action": torch.zeros(8, 5)}, [8])
-    store = FrameStore(8, tmp_path / "f")
-    v = samples_from_source(EpisodeListSource([ep]), None, store, WindowSpec.from_config(JOPATConfig.tiny()),
-                            action_dim=5, action_free=True)
-    data = builders.MetaWorldData(None, window_buffer(v, store, tmp_path / "v", batch_size=2), None, store, {})
-    assert stages.data_action_dim(data) == 5
+    ep = TensorDict({"pixels": torch.randint(0, 255, (8, 3, 32, 32), dtype=torch.uint8),
+                     "action": torch.zeros(8, 5)}, [8])
+    data = make_train_data([DataPart(EpisodeListSource([ep]), tmp_path / "tracks", action_free=True)],
+                           WindowSpec.from_config(JOPATConfig.tiny()), grid_size=5, work_dir=tmp_path, batch_size=2,
+                           progress=False)
+    assert data.demo is None and data.demo_actions is None and data.action_dim == 5
+    assert data.video.sample()["action_chunk"].shape[-1] == 5
+    assert stages.resolve_action_dim(_cfg("finetune", []), data)[0] == 5
 
 
 def test_video_folder_needs_model_action_dim_and_lerobot_must_match_it(tmp_path):

@@ -161,7 +161,7 @@ def test_libero_env_emits_the_task_and_the_evaluation_recipe_passes_it(one_threa
 
 class _Data:
     def __init__(self, task_names):
-        self.info = {"task_names": task_names}
+        self.task_names = task_names
 
 
 def test_multi_task_data_defaults_to_the_learned_embedding():

@@ -376,7 +376,7 @@ def attach_latent_cache(data, encoder, root: str | os.PathLike, *, enabled=True,
 
     ``data`` has ``store`` (a :class:`~jopat_rl.data.buffers.FrameStore`) and replay buffers ``demo``
     and/or ``video`` built by :func:`~jopat_rl.data.buffers.window_buffer` (the recipes'
-    ``MetaWorldData``); data without a frame store (synthetic batches) is returned unchanged.
+    ``TrainData``, :func:`~jopat_rl.data.builder.make_train_data`); data without a frame store (synthetic batches) is returned unchanged.
     ``encoder`` is the frozen target encoder, or a :class:`~jopat_rl.JOPATConfig` to build it
     from (``make_latent_encoder``); ``enabled`` is ``True``, ``False`` or ``"auto"``
     (:func:`latent_cache_enabled`, which then needs the config). ``fingerprint`` names the future

@@ -96,6 +96,12 @@ class EpisodeListSource(EpisodeSource):
     def default_tracker(self):
         return self._tracker if self._tracker is not None else super().default_tracker()
 
+    @property
+    def action_dim(self) -> int | None:
+        """The width of the first episode's ``action`` (``None``: no actions)."""
+        first = self.episodes[0] if self.episodes else None
+        return None if first is None or K.ACTION not in first.keys() else int(first[K.ACTION].shape[-1])
+
 
 class MetaWorldExpertSource(EpisodeSource):
     """Scripted-expert Meta-World episodes, collected through :class:`~jopat_rl.envs.metaworld.MetaWorldEnv`

@@ -29,7 +29,7 @@ def train_arm(cfg, data, arm: str, spec, folder: Path):
     """Pretrain (if the arm is pretrained) and finetune; both resume from their checkpoints."""
     from recipes.common import stages
 
-    model_cfg = stages.cfg_model(cfg, data, variant=spec.variant)
+    model_cfg = stages.model_config(cfg, data, variant=spec.variant)
     init = None
     if spec.pretrained:
         init = stages.pretrain(cfg, data, folder / "pretrain", model_cfg=model_cfg, progress=cfg.progress).checkpoint

@@ -1,10 +1,13 @@
 """``make_*`` builders shared by the recipes (``recipes/*/utils.py`` call these).
 
+The data builders turn a recipe's ``data.*`` settings into :class:`~jopat_rl.data.builder.DataPart` s and
+hand them to :func:`~jopat_rl.data.builder.make_train_data`, which returns the
+:class:`~jopat_rl.data.builder.TrainData` (buffers, statistics, action and state widths, task names).
+
 Meta-World data without any download: scripted-expert episodes collected through
 :class:`~jopat_rl.envs.metaworld.MetaWorldEnv` and a torchrl ``Collector``
 (:class:`~jopat_rl.data.sources.MetaWorldExpertSource`, at the model's resolution), simulator
-ground-truth point tracks cached on disk (:func:`~jopat_rl.data.track_cache.extract_tracks`), and
-torchrl replay buffers over a shared :class:`~jopat_rl.data.buffers.FrameStore`:
+ground-truth point tracks cached on disk, and torchrl replay buffers over one frame store:
 
 * demonstrations of the target task (actions kept);
 * action-free videos of *other* tasks (``action_free=True``: actions dropped, so the samples
@@ -19,9 +22,6 @@ defaults, so a policy sees at evaluation the frames it was trained on.
 from __future__ import annotations
 
 import os
-import tempfile
-import time
-from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Sequence
@@ -31,56 +31,14 @@ from tensordict import TensorDict
 
 from jopat_rl import JOPATConfig
 from jopat_rl import keys as K
+from jopat_rl.data.builder import DataPart, TrainData, make_train_data, task_names_for
+from jopat_rl.data.sources import MemoSource
 
 if TYPE_CHECKING:
     from jopat_rl.data.windows import WindowSpec
 
-__all__ = ["MemoSource", "MetaWorldData", "make_metaworld_source", "make_metaworld_data", "make_model",
-           "make_eval_env_factory", "make_policy", "make_synthetic_sampler", "evaluate_baselines",
-           "held_out_window", "held_out_windows"]
-
-
-class MemoSource:
-    """Wraps an episode source and keeps each loaded episode's frames/actions in memory, so the
-    track extraction and the sample building roll each simulator episode out only once.
-    (The per-step simulator frames the ground-truth tracker needs are not kept.)"""
-
-    def __init__(self, source):
-        self.source = source
-        self._episodes: dict[int, object] = {}
-
-    def episode_ids(self):
-        return self.source.episode_ids()
-
-    def __len__(self):
-        return len(self.source)
-
-    def default_tracker(self):
-        return self.source.default_tracker()
-
-    def load(self, episode_id: int):
-        from jopat_rl.data.episode import Episode
-
-        if episode_id in self._episodes:
-            return self._episodes[episode_id]
-        ep = self.source.load(episode_id)
-        self._episodes[episode_id] = Episode(ep.episode_id, ep.data, ep.fps, ep.name, track_frames=ep.data[K.PIXELS],
-                                             info=ep.info)
-        return ep
-
-    @property
-    def episodes(self):
-        return self._episodes
-
-    def action_dim(self) -> int:
-        """The action size of the collected data (``data["action"].shape[-1]`` of the first episode)."""
-        return int(self.load(self.episode_ids()[0]).data[K.ACTION].shape[-1])
-
-    def close(self) -> None:
-        """Release the wrapped source's simulator and renderers; the kept episodes stay readable."""
-        close = getattr(self.source, "close", None)
-        if callable(close):
-            close()
+__all__ = ["make_metaworld_source", "make_metaworld_data", "make_folder_data", "make_synthetic_data", "make_model",
+           "make_eval_env_factory", "make_policy", "make_synthetic_sampler", "evaluate_baselines", "held_out_windows"]
 
 
 def make_metaworld_source(task: str, num_episodes: int, steps: int, camera: str, image_size: int, seed: int,
@@ -90,33 +48,6 @@ def make_metaworld_source(task: str, num_episodes: int, steps: int, camera: str,
 
     return MemoSource(MetaWorldExpertSource(task, num_episodes, steps, camera=camera, size=(image_size, image_size),
                                             seed=seed, noise=noise))
-
-
-@dataclass
-class MetaWorldData:
-    """Replay buffers and bookkeeping of one Meta-World data build."""
-
-    demo: object | None
-    video: object | None
-    demo_actions: torch.Tensor | None  # every recorded demo action [T_total, A], to fit the normaliser
-    store: object
-    info: dict = field(default_factory=dict)
-    demo_states: torch.Tensor | None = None  # the demo windows' anchor states [n, S], to fit the state normaliser
-
-    def sampler(self, kind: str, demo_fraction: float = 1.0, batch_size: int | None = None):
-        """``sample()`` callable: ``"video"`` (pretraining), ``"demo"``, or ``"mixed"`` (finetuning)."""
-        from jopat_rl.data.buffers import mixed_buffer
-
-        if kind == "video":
-            if self.video is None:
-                raise ValueError("no action-free video was built (data.video_tasks is empty)")
-            return self.video.sample
-        if self.demo is None:
-            raise ValueError("no demonstrations were built (data.num_demos = 0)")
-        if kind == "demo" or demo_fraction >= 1.0 or self.video is None:
-            return self.demo.sample
-        rb = mixed_buffer(self.demo, self.video, demo_fraction, batch_size=batch_size or self.demo.batch_size)
-        return rb.sample
 
 
 # v2: tracks in MetaWorldEnv's (upright) image; v1 caches hold tracks in the raw, upside-down corner image
@@ -135,67 +66,39 @@ def _cache_dir(root: Path, task: str, n: int, steps: int, camera: str, size: int
                    f"_noise{noise:g}_{_CACHE_VERSION}_w{key_digest(asdict(spec), 8)}")
 
 
-def _run_scratch(work_dir: str | os.PathLike) -> Path:
-    """A fresh folder for this run's replay-buffer memmaps under ``work_dir/scratch``: runs may share
-    ``work_dir`` (and its track caches), never their buffers."""
-    root = Path(work_dir) / "scratch"
-    root.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f"run-{os.getpid()}-", dir=root))
-
-
 def make_metaworld_data(*, task: str | Sequence[str] | None, num_demos: int, video_tasks: Sequence[str],
                         videos_per_task: int, steps: int, camera: str, image_size: int, grid_size: int,
                         work_dir: str | os.PathLike, batch_size: int, spec: WindowSpec, seed: int = 0,
                         noise: float = 0.0, progress: bool = True,
-                        task_names: Sequence[str] | None = None) -> MetaWorldData:
+                        task_names: Sequence[str] | None = None) -> TrainData:
     """Collect, track (ground truth) and buffer ``num_demos`` demonstrations of each task in ``task``
     (one name or several, for a multi-task model) and action-free videos of ``video_tasks``, cut into
     the windows of ``spec`` (``WindowSpec.from_config(model_cfg)``). With ``task_names`` (the model's
     ``JOPATConfig.task_names``) every sample carries the ``task_index`` of its task, demo or video.
     Track caches under ``work_dir/tracks`` are reused by later runs."""
-    from jopat_rl.data.buffers import FrameStore, samples_from_source, window_buffer
-    from jopat_rl.data.track_cache import TrackCache, extract_tracks
-
     work_dir = Path(work_dir)
     demo_tasks = [task] if isinstance(task, str) else list(task or [])
     groups = [("demo", t, num_demos, False) for t in demo_tasks if num_demos > 0]
     groups += [("video", t, videos_per_task, True) for t in video_tasks if videos_per_task > 0]
-    index = None if task_names is None else {name: i for i, name in enumerate(task_names)}
-    unknown = [] if index is None else sorted({g[1] for g in groups} - set(index))
+    names = task_names_for([g[1] for g in groups], task_names, infer=False)  # Meta-World: the model's names only
+    unknown = [] if names is None else sorted({g[1] for g in groups} - set(names))
     if unknown:
         raise ValueError(f"model.task_names {list(task_names)} lacks the data's tasks {unknown}")
-    total_frames = sum(g[2] for g in groups) * steps
-    scratch = _run_scratch(work_dir)
-    store = FrameStore(max(total_frames, 1), scratch_dir=scratch / "frames")
-    parts: dict[str, list] = {"demo": [], "video": []}
-    info = {"demo_task": task if isinstance(task, str) else demo_tasks, "video_tasks": list(video_tasks),
-            "groups": []}
-    demo_actions = []
-    for kind, t, n, action_free in groups:
-        t0 = time.perf_counter()
-        src = make_metaworld_source(t, n, steps, camera, image_size, seed, noise)
-        cache = _cache_dir(work_dir / "tracks", t, n, steps, camera, image_size, grid_size, seed, noise, spec)
-        stats = extract_tracks(src, cache, spec=spec, grid_size=grid_size, progress=progress)
-        samples = samples_from_source(src, TrackCache(cache), store, spec, action_dim=src.action_dim(),
-                                      action_free=action_free, task_index=None if index is None else index[t])
-        src.close()
-        parts[kind].append(samples)
-        eps = src.episodes
-        ok = sum(bool(e.info.get("success")) for e in eps.values())
-        if kind == "demo":
-            demo_actions += [e.data[K.ACTION] for e in eps.values()]
-        info["groups"].append({"kind": kind, "task": t, "episodes": n, "windows": int(samples.batch_size[0]),
-                               "expert_successes": ok, "tracks": stats, "seconds": round(time.perf_counter() - t0, 1)})
-    def buffer(kind):
-        if not parts[kind]:
-            return None
-        return window_buffer(torch.cat(parts[kind]), store, scratch_dir=scratch / kind, batch_size=batch_size)
+    index = {name: i for i, name in enumerate(names or [])}
 
-    demo, video = buffer("demo"), buffer("video")
-    info["demo_windows"] = sum(int(p.batch_size[0]) for p in parts["demo"])
-    info["video_windows"] = sum(int(p.batch_size[0]) for p in parts["video"])
-    info["frames"] = store.size
-    return MetaWorldData(demo, video, torch.cat(demo_actions) if demo_actions else None, store, info)
+    def successes(src) -> dict:
+        return {"expert_successes": sum(bool(e.info.get("success")) for e in src.episodes.values())}
+
+    parts = [DataPart(partial(make_metaworld_source, t, n, steps, camera, image_size, seed, noise),
+                      _cache_dir(work_dir / "tracks", t, n, steps, camera, image_size, grid_size, seed, noise, spec),
+                      action_free=action_free, task_index=None if names is None else index[t],
+                      num_frames=n * steps, stats="episodes", label={"kind": kind, "task": t}, describe=successes)
+             for kind, t, n, action_free in groups]
+    data = make_train_data(parts, spec, grid_size=grid_size, work_dir=work_dir, batch_size=batch_size,
+                           task_names=names, progress=progress)
+    data.info = {"demo_task": task if isinstance(task, str) else demo_tasks, "video_tasks": list(video_tasks),
+                 **data.info}
+    return data
 
 
 def make_model(model_cfg: JOPATConfig, init_from: str | os.PathLike | None = None, use_ema: bool = True,
@@ -322,14 +225,6 @@ def held_out_windows(task: str, camera: str, image_size: int, grid_size: int, st
     return torch.cat(parts)
 
 
-def held_out_window(task: str, camera: str, image_size: int, grid_size: int, steps: int, seed: int,
-                    work_dir: str | os.PathLike, anchor: int = 10, *, spec: WindowSpec) -> TensorDict:
-    """One window of ``spec`` (with ground-truth tracks and visibility) of a held-out-seed expert episode:
-    the one at step ``anchor`` (the last one of a shorter episode)."""
-    samples = held_out_windows(task, camera, image_size, grid_size, steps, [seed], work_dir, spec=spec)
-    return samples[min(anchor, samples.batch_size[0] - 1)]
-
-
 def make_synthetic_sampler(model_cfg: JOPATConfig, num_samples: int, batch_size: int, seed: int = 0,
                            action_free: bool = False):
     """``sample(batch_size=batch_size)`` over a fixed synthetic dataset of ``model_cfg``'s windows
@@ -348,19 +243,20 @@ def make_synthetic_sampler(model_cfg: JOPATConfig, num_samples: int, batch_size:
     return sample
 
 
-def make_synthetic_data(model_cfg: JOPATConfig, num_samples: int, batch_size: int, seed: int = 0) -> MetaWorldData:
+def make_synthetic_data(model_cfg: JOPATConfig, num_samples: int, batch_size: int, seed: int = 0) -> TrainData:
     """Synthetic demonstrations and their action-free twins (smoke tests, resume and DDP checks), made with
     ``model_cfg``'s windows and ``action_dim`` (synthetic data has no action size of its own)."""
     demo = make_synthetic_sampler(model_cfg, num_samples, batch_size, seed=seed)
     video = make_synthetic_sampler(model_cfg, num_samples, batch_size, seed=seed + 1, action_free=True)
 
-    class _RB:  # the two attributes MetaWorldData.sampler uses
+    class _RB:  # the two attributes TrainData.sampler uses
         def __init__(self, fn):
             self.sample, self.batch_size = fn, batch_size
 
-    return MetaWorldData(_RB(demo), _RB(video), demo.data["action_chunk"].reshape(-1, model_cfg.action_dim), None,
-                         {"kind": "synthetic", "demo_windows": num_samples, "video_windows": num_samples, "frames": 0,
-                          "action_dim": model_cfg.action_dim})
+    return TrainData(_RB(demo), _RB(video), demo.data["action_chunk"].reshape(-1, model_cfg.action_dim), None,
+                     {"kind": "synthetic", "demo_windows": num_samples, "video_windows": num_samples, "frames": 0,
+                      "action_dim": model_cfg.action_dim}, action_dim=model_cfg.action_dim,
+                     state_dim=model_cfg.state_dim)
 
 
 def _check_num_views(model_cfg: JOPATConfig, cams) -> None:
@@ -416,15 +312,14 @@ def _check_libero_hdf5_model(src, model_cfg: JOPATConfig, action_dim: int | None
     return found
 
 
-def _task_index(src, model_cfg: JOPATConfig, data_tasks: list[str]):
+def _task_index(src, model_cfg: JOPATConfig):
     """``(task_names, {episode: task_index})`` of a multi-task source, else ``(None, None)``. Every window of
     multi-task data carries its task_index: in ``model.task_names`` when the model names them, else in the
-    data's own task order (``data_tasks``, distinct), which ``info["task_names"]`` reports so that the stage
+    data's own task order (``src.tasks``), which the data reports (``TrainData.task_names``) so that the stage
     turns the learned task embedding on (``stages.resolve_task_conditioning``)."""
     from recipes.common.recipe_config import RecipeConfigError
 
-    names = list(model_cfg.task_names) if model_cfg.task_conditioning != "none" else (
-        data_tasks if len(data_tasks) > 1 else None)
+    names = task_names_for(src.tasks, model_cfg.task_names if model_cfg.task_conditioning != "none" else None)
     if not names:
         return None, None
     try:
@@ -434,7 +329,7 @@ def _task_index(src, model_cfg: JOPATConfig, data_tasks: list[str]):
 
 
 def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch_size: int, action_free: bool,
-                     progress: bool = True, action_dim: int | None = None) -> MetaWorldData:
+                     progress: bool = True, action_dim: int | None = None) -> TrainData:
     """Buffers from a folder of videos (``kind="video_folder"``, always action-free) or a local LeRobot v3
     dataset (``"lerobot"``); tracks from the source's default tracker (Lucas-Kanade), cached under
     ``work_dir/tracks``; ``d["tracker"]="cotracker3"`` with ``tracker_checkpoint`` (and ``tracker_repo_dir``,
@@ -458,15 +353,14 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
     ``eye_in_hand_rgb``), ``state`` (the env's 9-d proprioception), ``replay`` (re-render the recorded
     states in LIBERO: frames at the model's size and exact ground-truth tracks) and ``demos_per_task`` (the
     first ``n`` demos of each file). Tasks as for LeRobot, from each file's language instruction."""
-    from jopat_rl.data.buffers import FrameStore, samples_from_source, window_buffer
     from jopat_rl.data.sources import LeRobotSource, VideoFolderSource
-    from jopat_rl.data.track_cache import TrackCache, extract_tracks, recipe_source_name
+    from jopat_rl.data.track_cache import recipe_source_name
     from jopat_rl.data.windows import WindowSpec
     from recipes.common.recipe_config import RecipeConfigError
 
     size = (model_cfg.image_size, model_cfg.image_size)
     spec = WindowSpec.from_config(model_cfg)
-    task_index = None
+    task_names = task_index = None
     if kind == "video_folder":
         if action_dim is None:
             raise RecipeConfigError("model.action_dim: data.kind=video_folder holds no actions to take it from; set "
@@ -485,16 +379,26 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
                                state=bool(d.get("state", False)), demos_per_task=d.get("demos_per_task"))
         name = recipe_source_name(kind, d["files"] if isinstance(d["files"], str) else files[0])
         action_dim = _check_libero_hdf5_model(src, model_cfg, action_dim)
-        task_names, task_index = _task_index(src, model_cfg, list(dict.fromkeys(src.tasks())))
+        task_names, task_index = _task_index(src, model_cfg)
     else:
         src = LeRobotSource(d["repo_id"], d["root"], camera_key=d.get("camera_key"), size=size,
                             action_key=d.get("action_key", "action"), state_key=d.get("state_key"),
                             tasks=d.get("tasks"), demos_per_task=d.get("demos_per_task"))
         name = recipe_source_name(kind, d["repo_id"])
         action_dim = _check_lerobot_model(src, d, model_cfg, action_dim)
-        task_names, task_index = _task_index(src, model_cfg, list(src.tasks))
-    # tracks are keyed by content (dataset root + fingerprint, camera(s), tracker + parameters, grid, size,
-    # window spec): another key gets its own folder, and extract_tracks re-checks the key stored inside
+        task_names, task_index = _task_index(src, model_cfg)
+    part = _folder_part(kind, name, d, src, model_cfg, spec, work_dir, action_free, task_index)
+    data = make_train_data([part], spec, grid_size=model_cfg.track_grid[0], work_dir=work_dir, batch_size=batch_size,
+                           action_dim=action_dim, task_names=task_names, progress=progress)
+    data.info = _folder_info(kind, src, data, task_names)
+    return data
+
+
+def _folder_part(kind: str, name: str, d: dict, src, model_cfg: JOPATConfig, spec, work_dir, action_free: bool,
+                 task_index) -> DataPart:
+    """The one part of folder / LeRobot / LIBERO data: tracks keyed by content (dataset root + fingerprint,
+    camera(s), tracker + parameters, grid, size, window spec), so another key gets its own folder, and
+    ``extract_tracks`` re-checks the key stored inside."""
     from jopat_rl.data.track_cache import make_tracker, recipe_cache_dir, track_cache_key
 
     tracker = make_tracker(d.get("tracker"), checkpoint=d.get("tracker_checkpoint"),
@@ -503,20 +407,13 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
     grid = model_cfg.track_grid[0]
     key = track_cache_key(src, tracker, spec, grid)
     cache = recipe_cache_dir(work_dir, kind, name, src, tracker, spec, grid, key=key)
-    extract_tracks(src, cache, tracker, spec=spec, grid_size=grid, progress=progress, key=key)
-    count = getattr(src, "num_frames", None)  # LeRobot: from the metadata, without decoding every video again
-    frames = sum(count(e) if count else src.load(e).data.batch_size[0] for e in src.episode_ids())
-    frames *= model_cfg.num_views
-    scratch = _run_scratch(work_dir)
-    store = FrameStore(frames, scratch_dir=scratch / "frames")
-    samples = samples_from_source(src, TrackCache(cache), store, spec, action_dim=action_dim, action_free=action_free,
-                                  task_index=task_index)
-    if hasattr(src, "close"):  # a LIBERO replay env, no longer needed once the frames are stored
-        src.close()
-    rb = window_buffer(samples, store, scratch / "rb", batch_size=batch_size)
-    actions = None if action_free else samples["action_chunk"].reshape(-1, action_dim)
-    info = {"kind": kind, "windows": int(samples.batch_size[0]), "frames": frames, "action_dim": int(action_dim),
-            "episodes": len(src)}
+    return DataPart(src, cache, action_free=action_free, task_index=task_index, tracker=tracker, key=key)
+
+
+def _folder_info(kind: str, src, data: TrainData, task_names) -> dict:
+    """The report of a folder / LeRobot / LIBERO data build."""
+    info = {"kind": kind, "windows": data.info["demo_windows"] + data.info["video_windows"],
+            "frames": data.store.max_frames, "action_dim": int(data.action_dim), "episodes": len(src)}
     if kind in ("lerobot", "libero_hdf5"):
         info.update(cameras=list(src.camera_keys), state_dim=src.state_dim,
                     tasks=sorted({src.episode_task(e) for e in src.episode_ids()}))
@@ -524,5 +421,4 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
             info["state_key"] = src.state_key
         if task_names:
             info["task_names"] = task_names  # the strings task_index indexes, in index order
-    states = samples[K.STATE] if K.STATE in samples.keys() and not action_free else None
-    return MetaWorldData(None if action_free else rb, rb if action_free else None, actions, store, info, states)
+    return info

@@ -21,43 +21,42 @@ from recipes.common.checks import train_config
 
 
 def make_data(cfg, *, demos: bool = True, videos: bool = True, batch_size: int, progress: bool = True):
-    """Replay buffers for ``data.kind``: ``metaworld`` (default, no download), ``synthetic``,
-    ``video_folder`` (action-free, LK tracks), ``lerobot`` (demonstrations, LK tracks) or ``libero_hdf5``
-    (LIBERO's demo files: LK tracks, or exact simulator tracks with ``data.replay=true``).
+    """The :class:`~jopat_rl.data.builder.TrainData` of ``data.kind``: ``metaworld`` (default, no download),
+    ``synthetic``, ``video_folder`` (action-free, LK tracks), ``lerobot`` (demonstrations, LK tracks) or
+    ``libero_hdf5`` (LIBERO's demo files: LK tracks, or exact simulator tracks with ``data.replay=true``).
 
-    The windows are the model's (``WindowSpec.from_config(cfg_model(cfg))``). Building the data
-    reads only the model's shapes, never ``action_dim``: that comes from the data afterwards
-    (:func:`cfg_model` with ``data``). Synthetic data has no action size of its own; it is made
-    with ``model.action_dim`` or the preset's."""
+    The windows are cut to the shapes of :func:`data_shapes`; the data reports its own action and state
+    widths and task names, from which :func:`model_config` then builds the model's config. Synthetic data
+    has no action size of its own; it is made with ``model.action_dim`` or the preset's."""
     from jopat_rl.data.windows import WindowSpec
 
     d = cfg.data
     kind = d.get("kind", "metaworld")
+    shapes = data_shapes(cfg)
     if kind == "synthetic":
-        return builders.make_synthetic_data(cfg_model(cfg), int(d.get("num_samples", 64)), batch_size, seed=d.seed)
+        return builders.make_synthetic_data(shapes, int(d.get("num_samples", 64)), batch_size, seed=d.seed)
     if kind in ("video_folder", "lerobot", "libero_hdf5"):
         with timeit("data"):
             return _latents(cfg, builders.make_folder_data(
-                kind, dict(OmegaConf.to_container(d, resolve=True)), cfg_model(cfg), cfg.work_dir, batch_size,
-                action_free=not demos, progress=progress, action_dim=user_action_dim(cfg)), progress)
-    model_cfg = cfg_model(cfg)
+                kind, dict(OmegaConf.to_container(d, resolve=True)), shapes, cfg.work_dir, batch_size,
+                action_free=not demos, progress=progress, action_dim=user_action_dim(cfg)), shapes, progress)
     with timeit("data"):
         task = d.task if isinstance(d.task, str) or d.task is None else list(d.task)
         return _latents(cfg, builders.make_metaworld_data(
             task=task if demos else None, num_demos=d.num_demos if demos else 0,
             video_tasks=list(d.video_tasks) if videos else [], videos_per_task=d.videos_per_task if videos else 0,
-            steps=d.steps, camera=d.camera, image_size=model_cfg.image_size, grid_size=model_cfg.track_grid[0],
-            work_dir=cfg.work_dir, batch_size=batch_size, spec=WindowSpec.from_config(model_cfg), seed=d.seed,
+            steps=d.steps, camera=d.camera, image_size=shapes.image_size, grid_size=shapes.track_grid[0],
+            work_dir=cfg.work_dir, batch_size=batch_size, spec=WindowSpec.from_config(shapes), seed=d.seed,
             noise=d.noise, progress=progress,
-            task_names=list(model_cfg.task_names) if model_cfg.task_conditioning != "none" else None), progress)
+            task_names=list(shapes.task_names) if shapes.task_conditioning != "none" else None), shapes, progress)
 
 
-def _latents(cfg, data, progress: bool):
+def _latents(cfg, data, shapes, progress: bool):
     """``data.latent_cache`` (true | false | auto): the buffers give ``future_latent`` from the latent cache
     under ``work_dir/latents`` (:func:`~jopat_rl.data.latent_cache.attach_latent_cache`)."""
     from jopat_rl.data.latent_cache import attach_latent_cache
 
-    return attach_latent_cache(data, cfg_model(cfg), Path(cfg.work_dir) / "latents", progress=progress,
+    return attach_latent_cache(data, shapes, Path(cfg.work_dir) / "latents", progress=progress,
                                enabled=cfg.data.get("latent_cache", "auto"), device=cfg.get("device", None))
 
 
@@ -67,29 +66,14 @@ def user_action_dim(cfg) -> int | None:
     return model.get("action_dim", None)
 
 
-def data_action_dim(data) -> int | None:
-    """The width of the actions ``data`` holds (None if it cannot tell): the builder's
-    ``info["action_dim"]``, else the demonstration actions' last dim, else the last dim of the
-    stored ``action_chunk`` (action-free windows are built with the source's action width)."""
-    from jopat_rl import keys as K
-
-    found = getattr(data, "action_dim", None) or (getattr(data, "info", None) or {}).get("action_dim")
-    if found is None and getattr(data, "demo_actions", None) is not None:
-        found = data.demo_actions.shape[-1]
-    for rb in (getattr(data, "demo", None), getattr(data, "video", None)):
-        storage = getattr(rb, "storage", None)
-        if found is None and storage is not None and len(storage):
-            found = storage[0][K.ACTION_CHUNK].shape[-1]
-    return None if found is None else int(found)
-
-
 def resolve_action_dim(cfg, data) -> tuple[int, str]:
-    """``(action_dim, where it came from)``: ``model.action_dim`` if the user gave it, else the data's.
+    """``(action_dim, where it came from)``: ``model.action_dim`` if the user gave it, else the data's
+    (``TrainData.action_dim``, the width its windows were cut with).
 
     A user-given value that disagrees with the data's actions is refused, naming both."""
     from recipes.common.recipe_config import RecipeConfigError
 
-    given, found = user_action_dim(cfg), data_action_dim(data)
+    given, found = user_action_dim(cfg), getattr(data, "action_dim", None)
     kind = cfg.data.get("kind", "metaworld")
     if given is not None and found is not None and int(given) != found:
         raise RecipeConfigError(f"model.action_dim={given}, but the data (data.kind={kind}) has {found}-d actions: "
@@ -99,35 +83,46 @@ def resolve_action_dim(cfg, data) -> tuple[int, str]:
     if found is None:
         raise RecipeConfigError(f"model.action_dim: the data (data.kind={kind}) holds no actions to take it from; "
                                 f"set model.action_dim to the action size of the robot")
-    return found, f"the data (data.kind={kind}, {found}-d actions)"
+    return int(found), f"the data (data.kind={kind}, {found}-d actions)"
 
 
-def cfg_model(cfg, data=None, **extra):
-    """``JOPATConfig.<model.preset>(**model)``: ``preset`` is ``tiny`` (default, CPU) or ``paper``.
-
-    ``model.action_dim`` is optional: absent or null, it is taken from ``data``'s actions
-    (:func:`resolve_action_dim`). Without ``data`` (the shape-only uses that build the data: image
-    size, track grid, windows) the preset's ``action_dim`` stands in for it."""
-    from jopat_rl import JOPATConfig
-
+def _user_model(cfg, extra: dict) -> tuple[str, dict]:
+    """``(preset, settings)`` of ``cfg.model`` with ``extra`` on top; a null ``action_dim`` is left out."""
     d = {**OmegaConf.to_container(cfg.model, resolve=True), **extra}
     preset = d.pop("preset", "tiny")
     if d.get("action_dim", 0) is None:
         d.pop("action_dim")
-    if data is not None:
-        d["action_dim"] = resolve_action_dim(cfg, data)[0]
+    return preset, d
+
+
+def data_shapes(cfg, **extra):
+    """``JOPATConfig.<model.preset>(**model)`` as the data sees it: image size, track grid, windows, views,
+    state width and task names, the shapes the data is cut to. ``preset`` is ``tiny`` (default, CPU) or
+    ``paper``. Its ``action_dim`` is not read (a null ``model.action_dim`` leaves the preset's): the model's
+    own config is :func:`model_config`, built once the data says its action width."""
+    from jopat_rl import JOPATConfig
+
+    preset, d = _user_model(cfg, extra)
     return getattr(JOPATConfig, preset)(**d)
 
 
-def data_task_names(data) -> list[str] | None:
-    """The task strings ``data``'s ``task_index`` entries index (``info["task_names"]``, in index order), or
-    ``None`` when the data does not say."""
-    names = (getattr(data, "info", None) or {}).get("task_names")
-    return None if names is None else [str(n) for n in names]
+def model_config(cfg, data, **extra):
+    """The model's ``JOPATConfig``, built once from the user's ``model.*`` (and ``extra``) and ``data``'s
+    facts: ``action_dim`` from the data unless ``model.action_dim`` is given (:func:`resolve_action_dim`),
+    and the task conditioning resolved against the data's task names (:func:`task_conditioning`)."""
+    from jopat_rl import JOPATConfig
+
+    preset, d = _user_model(cfg, extra)
+    d["action_dim"] = resolve_action_dim(cfg, data)[0]
+    default = JOPATConfig.__dataclass_fields__
+    d.update(task_conditioning(cfg, data, d.get("task_conditioning", default["task_conditioning"].default),
+                               d.get("task_names", default["task_names"].default)))
+    return getattr(JOPATConfig, preset)(**d)
 
 
-def resolve_task_conditioning(cfg, data, model_cfg):
-    """The model config with its task conditioning resolved against ``data``'s tasks.
+def task_conditioning(cfg, data, mode: str, task_names) -> dict:
+    """The changes to a model's ``task_conditioning`` / ``task_names`` (``mode`` / ``task_names`` so far) that
+    ``data``'s task names (``TrainData.task_names``) call for; ``{}``: none.
 
     The learned task embedding is the default for multi-task data: with ``model.task_conditioning`` not
     given, data holding two or more tasks gets ``task_conditioning="embedding"`` and ``task_names`` from
@@ -136,28 +131,27 @@ def resolve_task_conditioning(cfg, data, model_cfg):
     given ones that differ from the data's are refused, naming both."""
     from recipes.common.recipe_config import RecipeConfigError
 
-    names = data_task_names(data)
-    given = cfg.get("model") or {}
+    names = getattr(data, "task_names", None)
     if names is None:
-        return model_cfg
-    mode = model_cfg.task_conditioning if "task_conditioning" in given else ("embedding" if len(names) > 1 else "none")
+        return {}
+    names = [str(n) for n in names]
+    given = cfg.get("model") or {}
+    mode = mode if "task_conditioning" in given else ("embedding" if len(names) > 1 else "none")
     if mode == "none":
-        return model_cfg.replace(task_conditioning="none")
-    if not model_cfg.task_names:
-        return model_cfg.replace(task_conditioning=mode, task_names=tuple(names))
-    if list(model_cfg.task_names) != names:
-        raise RecipeConfigError(f"model.task_names: {list(model_cfg.task_names)[:3]}... ({len(model_cfg.task_names)}) "
+        return {"task_conditioning": "none"}
+    if not task_names:
+        return {"task_conditioning": mode, "task_names": tuple(names)}
+    if list(task_names) != names:
+        raise RecipeConfigError(f"model.task_names: {list(task_names)[:3]}... ({len(task_names)}) "
                                 f"differ from the data's task strings {names[:3]}... ({len(names)}); leave "
                                 f"model.task_names empty to take them from the data")
-    return model_cfg
+    return {}
 
 
-def _stage_model_cfg(cfg, data, model_cfg):
-    """The stage's model config with its ``action_dim`` (and its source) and its task conditioning
-    (:func:`resolve_task_conditioning`) resolved against ``data``."""
-    action_dim, source = resolve_action_dim(cfg, data)
-    model_cfg = (model_cfg or cfg_model(cfg)).replace(action_dim=action_dim)
-    return resolve_task_conditioning(cfg, data, model_cfg), source
+def resolve_task_conditioning(cfg, data, model_cfg):
+    """``model_cfg`` with its task conditioning resolved against ``data``'s tasks (:func:`task_conditioning`)."""
+    changes = task_conditioning(cfg, data, model_cfg.task_conditioning, model_cfg.task_names)
+    return model_cfg.replace(**changes) if changes else model_cfg
 
 
 def stage_device(cfg, dist_info: DistInfo = DistInfo()) -> torch.device:
@@ -191,7 +185,7 @@ def pretrain(cfg, data, run_dir: Path, logger=None, dist_info: DistInfo = DistIn
     """Action-free pretraining: every sample has ``is_action_free=True`` (action branch masked)."""
     from jopat_rl.training import train
 
-    model_cfg, _ = _stage_model_cfg(cfg, data, model_cfg)
+    model_cfg = model_cfg or model_config(cfg, data)
     model = builders.make_model(model_cfg, seed=cfg.seed, device=stage_device(cfg, dist_info))
     tc = train_config(cfg.pretrain, cfg.seed)
     micro = tc.micro_batch_size(dist_info.world_size)  # batch_size is global: each process samples its share
@@ -210,7 +204,7 @@ def finetune(cfg, data, run_dir: Path, init_from=None, logger=None, dist_info: D
     and a fresh task embedding when the checkpoint had no task conditioning; both are printed."""
     from jopat_rl.training import train
 
-    model_cfg, action_dim_from = _stage_model_cfg(cfg, data, model_cfg)
+    model_cfg, action_dim_from = model_cfg or model_config(cfg, data), resolve_action_dim(cfg, data)[1]
     use_ema = bool(cfg.finetune.get("use_ema", True))
     model = builders.make_model(model_cfg, init_from=init_from, use_ema=use_ema, demo_actions=data.demo_actions,
                                 seed=cfg.seed, action_dim_from=action_dim_from, device=stage_device(cfg, dist_info),
