@@ -136,14 +136,18 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
-def temp_owner(path: Path) -> int | None:
-    """The writer's pid in a cache temp name ``.tmp-<what>-<pid>-<hex>`` (``None``: the name holds none).
+def temp_owner(path: Path, field: int = 2) -> int | None:
+    """The writer's pid in a cache temp name, its ``field``-th ``-``-separated part (the track cache's
+    ``.tmp-<what>-<pid>-<hex>``: 2; the latent cache's ``.tmp-<pid>-<hex>-<what>``: 1); ``None``: the name
+    holds none.
 
-    >>> temp_owner(Path(".tmp-episode_000003-4242-1a2b3c4d")), temp_owner(Path(".tmp-x"))
-    (4242, None)
+    >>> temp_owner(Path(".tmp-episode_000003-4242-1a2b3c4d")), temp_owner(Path(".tmp-4242-1a2b-x"), 1)
+    (4242, 4242)
+    >>> temp_owner(Path(".tmp-x")) is None
+    True
     """
     try:
-        return int(path.name.split("-")[2])
+        return int(path.name.split("-")[field])
     except (IndexError, ValueError):
         return None
 

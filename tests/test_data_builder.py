@@ -112,3 +112,69 @@ def test_libero_and_video_folder_data_are_unchanged(tmp_path):
     assert _hash(torch.get_rng_state()) == "afcd2ff7a153fbc4"
     assert data.info == {"kind": "video_folder", "windows": 38, "frames": 40, "action_dim": 4, "episodes": 2}
     assert (data.action_dim, data.state_dim, data.task_names) == (4, 0, None)
+
+
+def test_every_source_follows_the_episode_source_interface():
+    """One interface: ``tasks``, ``action_dim`` and ``state_dim`` are properties on every source, never methods."""
+    from jopat_rl.data import (
+        EpisodeListSource,
+        EpisodeSource,
+        LeRobotSource,
+        MemoSource,
+        MetaWorldExpertSource,
+        VideoFolderSource,
+    )
+    from jopat_rl.data.libero_hdf5 import LiberoHDF5Source
+
+    for cls in (EpisodeListSource, LeRobotSource, MemoSource, MetaWorldExpertSource, VideoFolderSource,
+                LiberoHDF5Source):
+        assert issubclass(cls, EpisodeSource), cls
+        for name in ("tasks", "action_dim", "state_dim"):
+            assert isinstance(getattr(cls, name), property), (cls, name)
+        for name in ("episode_ids", "load", "default_tracker", "num_frames", "episode_task", "task_index_map", "close"):
+            assert callable(getattr(cls, name)), (cls, name)
+
+
+def test_task_index_map_names_the_missing_tasks():
+    from tensordict import TensorDict
+
+    from jopat_rl.data import EpisodeListSource
+
+    class TwoTasks(EpisodeListSource):
+        tasks = property(lambda self: ["a", "b"])
+
+        def episode_task(self, e):
+            return "ab"[e]
+
+    ep = TensorDict({"pixels": torch.zeros(3, 3, 4, 4, dtype=torch.uint8)}, [3])
+    src = TwoTasks([ep, ep])
+    assert src.task_index_map(["b", "a"]) == {0: 1, 1: 0}
+    with pytest.raises(ValueError, match=r"model.task_names \['a'\] lacks the tasks \['b'\] of the source; its tasks "
+                                         r"are \['a', 'b'\]"):
+        src.task_index_map(["a"])
+
+
+def test_latent_cache_sweeper_keeps_a_live_writers_temp(tmp_path):
+    """The latent cache's temps are ``.tmp-<pid>-<hex>-<name>``: a live writer's stays, a dead one's goes."""
+    import os
+
+    from jopat_rl.data.latent_cache import LatentCache
+
+    cache = LatentCache(tmp_path)
+    tmp_path.mkdir(exist_ok=True)
+    live, dead = tmp_path / f".tmp-{os.getppid()}-1a2b3c4d-x.memmap", tmp_path / ".tmp-999999999-1a2b3c4d-x.memmap"
+    live.write_text(""), dead.write_text("")
+    assert cache.clean_stale() == 1 and live.exists() and not dead.exists()
+
+
+def test_docstring_examples_run():
+    import doctest
+
+    import jopat_rl.atomic
+    import jopat_rl.data.builder
+    import jopat_rl.data.source
+    import jopat_rl.hashing
+
+    for mod in (jopat_rl.data.builder, jopat_rl.data.source, jopat_rl.atomic, jopat_rl.hashing):
+        res = doctest.testmod(mod)
+        assert res.attempted > 0 and res.failed == 0, mod.__name__

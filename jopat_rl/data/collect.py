@@ -86,6 +86,12 @@ class CollectSummary:
     failed: int = 0
     seeds_saved: list[int] = field(default_factory=list)
 
+    def record_saved(self, seed: int) -> None:
+        """Count one saved episode (collected with ``seed``)."""
+        self.saved += 1
+        self.total_episodes += 1
+        self.seeds_saved.append(seed)
+
 
 def _key_name(key) -> str:
     return ".".join(key) if isinstance(key, tuple) else str(key)
@@ -238,27 +244,13 @@ def collect_demos(
 
     root = Path(root)
     repo_id = repo_id or f"local/{root.name}"
-    env = env_factory()
-    if env.batch_size != torch.Size([]):
-        raise ValueError(f"collect_demos needs an unbatched env, got batch_size={tuple(env.batch_size)}")
-    if keep_sim_state and "sim" not in env.observation_spec.keys():
-        raise ValueError("keep_sim_state=True but the env has no 'sim' observations; build it with sim_state=True")
+    env = _checked_env(env_factory(), keep_sim_state)
     features, source = features_from_env(env, camera_name=camera_name, keep_sim_state=keep_sim_state)
-
-    if (root / "meta" / "info.json").exists():
-        dataset, seeds_done = _open_existing(repo_id, root, features)
-    else:
-        dataset = LeRobotDataset.create(repo_id, fps=fps, features=features, root=root,
-                                        robot_type=robot_type, use_videos=use_videos)
-        seeds_done = []
-    sidecar = _read_sidecar(root)
-    next_attempt = int(sidecar.get("next_attempt", 0))
-    if seeds_done:
-        next_attempt = max(next_attempt, max(seeds_done) - seed + 1)
+    dataset, seeds_done, next_attempt = _open_dataset(repo_id, root, features, fps=fps, robot_type=robot_type,
+                                                      use_videos=use_videos, seed=seed)
     summary = CollectSummary(root=root, repo_id=repo_id, total_episodes=len(seeds_done))
     missing = num_episodes - len(seeds_done)
-    if max_attempts is None:
-        max_attempts = 3 * max(missing, 0) + 10
+    max_attempts = 3 * max(missing, 0) + 10 if max_attempts is None else max_attempts
     bar = tqdm(total=num_episodes, initial=len(seeds_done), desc=f"demos {repo_id}", disable=not progress)
     since_checkpoint = 0
     try:
@@ -267,12 +259,9 @@ def collect_demos(
             traj = collect_trajectory(env, policy, ep_seed, frames_per_batch=frames_per_batch)
             summary.attempts += 1
             next_attempt += 1
-            success = bool(traj.get(("next", SUCCESS)).any())
-            if success or not successful_only:
+            if bool(traj.get(("next", SUCCESS)).any()) or not successful_only:
                 _write_episode(dataset, traj, features, source, task_description, ep_seed)
-                summary.saved += 1
-                summary.total_episodes += 1
-                summary.seeds_saved.append(ep_seed)
+                summary.record_saved(ep_seed)
                 since_checkpoint += 1
                 bar.update(1)
             else:
@@ -288,6 +277,30 @@ def collect_demos(
         dataset.finalize()
         env.close()
     return summary
+
+
+def _checked_env(env: EnvBase, keep_sim_state: bool) -> EnvBase:
+    if env.batch_size != torch.Size([]):
+        raise ValueError(f"collect_demos needs an unbatched env, got batch_size={tuple(env.batch_size)}")
+    if keep_sim_state and "sim" not in env.observation_spec.keys():
+        raise ValueError("keep_sim_state=True but the env has no 'sim' observations; build it with sim_state=True")
+    return env
+
+
+def _open_dataset(repo_id: str, root: Path, features: dict, *, fps: int, robot_type, use_videos: bool, seed: int):
+    """``(dataset, seeds already saved, next attempt)``: the dataset at ``root`` resumed, or a new one."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    if (root / "meta" / "info.json").exists():
+        dataset, seeds_done = _open_existing(repo_id, root, features)
+    else:
+        dataset = LeRobotDataset.create(repo_id, fps=fps, features=features, root=root,
+                                        robot_type=robot_type, use_videos=use_videos)
+        seeds_done = []
+    next_attempt = int(_read_sidecar(root).get("next_attempt", 0))
+    if seeds_done:
+        next_attempt = max(next_attempt, max(seeds_done) - seed + 1)
+    return dataset, seeds_done, next_attempt
 
 
 def _write_episode(dataset, traj: TensorDictBase, features: dict, source: dict, task: str, ep_seed: int) -> None:

@@ -63,6 +63,7 @@ import os
 import sys
 import time
 import uuid
+from functools import partial
 from pathlib import Path
 from typing import Iterable
 
@@ -71,7 +72,7 @@ from tensordict import MemoryMappedTensor
 from torch import nn
 
 from jopat_rl import keys as K
-from jopat_rl.atomic import atomic_write_text, sweep_stale_temps
+from jopat_rl.atomic import atomic_write_text, sweep_stale_temps, temp_owner
 from jopat_rl.hashing import module_sha256, to_jsonable
 
 __all__ = ["LatentCache", "build_latent_cache", "encoder_identity", "frames_fingerprint", "cache_key",
@@ -201,7 +202,7 @@ class LatentCache:
 
     def clean_stale(self) -> int:
         """Delete ``.tmp-*`` files left by dead writers; return how many."""
-        return sweep_stale_temps(self.folder)
+        return sweep_stale_temps(self.folder, owner=partial(temp_owner, field=1))  # names: .tmp-<pid>-<hex>-...
 
 
 def _encode(encoder: nn.Module, x: torch.Tensor, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
@@ -237,8 +238,6 @@ def build_latent_cache(frames, encoder: nn.Module, root: str | os.PathLike, *, i
 
     Returns the complete :class:`LatentCache`; its ``stats`` counts ``computed_shards`` and ``cached_shards``.
     """
-    from tqdm.auto import tqdm
-
     if dtype not in _DTYPES.values():
         raise ValueError(f"dtype: expected torch.float32 or torch.bfloat16 (never float16: the SDXL VAE "
                          f"overflows to NaN in fp16), got {dtype}")
@@ -250,21 +249,8 @@ def build_latent_cache(frames, encoder: nn.Module, root: str | os.PathLike, *, i
         raise ValueError("index: no frames to encode")
     device = _resolve_device(device)
     t0 = time.perf_counter()
-    identity = encoder_identity(encoder)
-    fp = fingerprint if fingerprint is not None else frames_fingerprint(frames, index)
-    key = cache_key(identity, fp, n, dtype)
-    cache = LatentCache(Path(root) / f"{type(encoder).__name__}-{key[:16]}")
-    cache.folder.mkdir(parents=True, exist_ok=True)
-    m = cache.manifest()
-    if m is not None and m.get("key") != key:  # a 16-hex-digit prefix collision, or a foreign folder
-        raise ValueError(f"{cache.manifest_path}: key {m.get('key')!r} does not match this build's {key!r}")
-    if m is None:
-        m = {"format": FORMAT_VERSION, "key": key, "encoder": identity, "frames_fingerprint": fp,
-             "num_frames": n, "frame_shape": list(_frames_at(frames, index[:1]).shape[1:]),
-             "dtype": str(dtype).removeprefix("torch."), "shard_size": int(shard_size), "done": [],
-             "latent_shape": None, "complete": False}
-        cache.write_manifest(m)
-    stats = {"key": key, "folder": str(cache.folder), "num_frames": n, "computed_shards": 0, "cached_shards": 0,
+    cache, m = _open_cache(frames, encoder, root, index, fingerprint, dtype, shard_size)
+    stats = {"key": m["key"], "folder": str(cache.folder), "num_frames": n, "computed_shards": 0, "cached_shards": 0,
              "hash_seconds": round(time.perf_counter() - t0, 2)}
     if cache.is_complete:
         stats["cached_shards"] = -(-n // int(m["shard_size"]))
@@ -280,27 +266,8 @@ def build_latent_cache(frames, encoder: nn.Module, root: str | os.PathLike, *, i
     home = home.device if home is not None else torch.device("cpu")
     encoder.to(device)
     try:
-        bar = tqdm(total=sum(min(shard_size, n - s * shard_size) for s in todo), unit="frame", file=sys.stderr,
-                   desc=f"latents {type(encoder).__name__} ({len(todo)}/{shards} shards)", disable=not progress)
-        for s in todo:
-            rows = index[s * shard_size:(s + 1) * shard_size]
-            parts = []
-            for a in range(0, len(rows), batch_size):
-                parts.append(_encode(encoder, _frames_at(frames, rows[a:a + batch_size]), device, dtype))
-                bar.update(len(parts[-1]))
-            z = torch.cat(parts)
-            if z.ndim != 4 or len(z) != len(rows):
-                raise ValueError(f"encoder {type(encoder).__name__}: expected latents [n, C, h, w] with n={len(rows)} "
-                                 f"for uint8 [n, 3, H, W] frames, got {list(z.shape)}")
-            _publish(z, cache.shard_path(s))
-            m = cache.manifest()
-            m["done"] = sorted(set(m["done"]) | {s})
-            m["latent_shape"] = list(z.shape[1:])
-            cache.write_manifest(m)
-            stats["computed_shards"] += 1
-            if delay_s:
-                time.sleep(delay_s)
-        bar.close()
+        stats["computed_shards"] = _encode_shards(cache, frames, encoder, index, todo, shard_size, batch_size, device,
+                                                  dtype, progress, delay_s)
     finally:
         encoder.to(home)
     _consolidate(cache, shards, shard_size)
@@ -309,6 +276,56 @@ def build_latent_cache(frames, encoder: nn.Module, root: str | os.PathLike, *, i
     log.info("latent cache %s: %d shards computed, %d cached", cache.folder, stats["computed_shards"],
              stats["cached_shards"])
     return cache
+
+
+def _open_cache(frames, encoder: nn.Module, root, index: torch.Tensor, fingerprint: str | None, dtype: torch.dtype,
+                shard_size: int) -> tuple[LatentCache, dict]:
+    """The cache folder of this build's key under ``root`` and its manifest (written when new)."""
+    n = len(index)
+    identity = encoder_identity(encoder)
+    fp = fingerprint if fingerprint is not None else frames_fingerprint(frames, index)
+    key = cache_key(identity, fp, n, dtype)
+    cache = LatentCache(Path(root) / f"{type(encoder).__name__}-{key[:16]}")
+    cache.folder.mkdir(parents=True, exist_ok=True)
+    m = cache.manifest()
+    if m is not None and m.get("key") != key:  # a 16-hex-digit prefix collision, or a foreign folder
+        raise ValueError(f"{cache.manifest_path}: key {m.get('key')!r} does not match this build's {key!r}")
+    if m is None:
+        m = {"format": FORMAT_VERSION, "key": key, "encoder": identity, "frames_fingerprint": fp,
+             "num_frames": n, "frame_shape": list(_frames_at(frames, index[:1]).shape[1:]),
+             "dtype": str(dtype).removeprefix("torch."), "shard_size": int(shard_size), "done": [],
+             "latent_shape": None, "complete": False}
+        cache.write_manifest(m)
+    return cache, m
+
+
+def _encode_shards(cache: LatentCache, frames, encoder: nn.Module, index: torch.Tensor, todo: list[int],
+                   shard_size: int, batch_size: int, device, dtype, progress: bool, delay_s: float) -> int:
+    """Encode and publish the shards ``todo`` (each one resumable unit); returns how many."""
+    from tqdm.auto import tqdm
+
+    n, shards = len(index), -(-len(index) // shard_size)
+    bar = tqdm(total=sum(min(shard_size, n - s * shard_size) for s in todo), unit="frame", file=sys.stderr,
+               desc=f"latents {type(encoder).__name__} ({len(todo)}/{shards} shards)", disable=not progress)
+    for s in todo:
+        rows = index[s * shard_size:(s + 1) * shard_size]
+        parts = []
+        for a in range(0, len(rows), batch_size):
+            parts.append(_encode(encoder, _frames_at(frames, rows[a:a + batch_size]), device, dtype))
+            bar.update(len(parts[-1]))
+        z = torch.cat(parts)
+        if z.ndim != 4 or len(z) != len(rows):
+            raise ValueError(f"encoder {type(encoder).__name__}: expected latents [n, C, h, w] with n={len(rows)} "
+                             f"for uint8 [n, 3, H, W] frames, got {list(z.shape)}")
+        _publish(z, cache.shard_path(s))
+        m = cache.manifest()
+        m["done"] = sorted(set(m["done"]) | {s})
+        m["latent_shape"] = list(z.shape[1:])
+        cache.write_manifest(m)
+        if delay_s:
+            time.sleep(delay_s)
+    bar.close()
+    return len(todo)
 
 
 def _consolidate(cache: LatentCache, shards: int, shard_size: int) -> None:

@@ -210,6 +210,43 @@ def _batched_window_tracks(frames, tracker, queries, spec: WindowSpec, anchors, 
     return TensorDict({K.TRACKS: tracks, K.VISIBILITY: vis, K.TRACK_MASK: mask, "step": anchors.clone()}, [n])
 
 
+def _frame_keys(px: torch.Tensor, views: torch.Tensor | None, idx: TensorDict, frames: str, frame_offset,
+                episode_id, pixels_key: str, views_key: str) -> dict:
+    """The windows' frames (``frames="pixels"``) or frame-store indices (``"index"``), every view's history."""
+    T = px.shape[0]
+    if views is not None:
+        check_shape(views_key, views, (T, None, 3, px.shape[-2], px.shape[-1]), 0, dtype=torch.uint8,
+                    where=f"episode {episode_id} {views_key}")
+        if not torch.equal(views[:, 0], px):
+            raise ValueError(f"episode {episode_id}: {views_key}[:, 0] must be {pixels_key} (view 0 is the tracked camera)")
+    offsets = torch.as_tensor(frame_offset).reshape(-1)
+    n_views = 1 if views is None else views.shape[1]
+    if frames == "index" and len(offsets) != n_views:
+        raise ValueError(f"episode {episode_id}: frame_offset: expected one offset per view ({n_views}), "
+                         f"got {offsets.tolist()}")
+    if frames == "pixels":
+        return {K.PIXELS_HISTORY: px[idx["history_index"]] if views is None else views[idx["history_index"]],
+                K.FUTURE_PIXELS: px[idx["future_index"]]}
+    if frames == "index":
+        hist = idx["history_index"]
+        return {K.PIXELS_HISTORY + "_index": hist + offsets[0] if views is None else hist[..., None] + offsets,
+                K.FUTURE_PIXELS + "_index": idx["future_index"] + offsets[0]}
+    raise ValueError(f"frames: expected 'pixels' or 'index', got {frames!r}")
+
+
+def _track_keys(window_tracks: TensorDict, idx: TensorDict, spec: WindowSpec, episode_id) -> dict:
+    """The windows' tracks, visibility and track mask, checked against the window arithmetic."""
+    n = idx.batch_size[0]
+    if window_tracks.batch_size[0] != n or not torch.equal(window_tracks["step"], idx["step"]):
+        raise ValueError(f"episode {episode_id}: window_tracks step: expected anchors {idx['step'].tolist()[:5]}... "
+                         f"(n={n}), got n={window_tracks.batch_size[0]}")
+    check_shape(K.TRACKS, window_tracks[K.TRACKS], (n, spec.track_horizon, None, 2), 0,
+                where=f"episode {episode_id} {K.TRACKS}")
+    if not torch.equal(window_tracks[K.TRACK_MASK], idx["track_mask"]):
+        raise ValueError(f"episode {episode_id}: cached track_mask disagrees with the window arithmetic")
+    return {k: window_tracks[k] for k in (K.TRACKS, K.VISIBILITY, K.TRACK_MASK)}
+
+
 def build_window_samples(episode: TensorDict, window_tracks: TensorDict | None, spec: WindowSpec,
                          *, action_dim: int | None = None, frames: str = "pixels", frame_offset: int = 0,
                          episode_id: int | str = "?", on_short: str = "raise",
@@ -271,25 +308,7 @@ def build_window_samples(episode: TensorDict, window_tracks: TensorDict | None, 
         check_shape(state_key, st, (T, None), 0, where=f"episode {episode_id} {state_key}")
         out[K.STATE] = st[idx["step"]].float()
     views = episode.get(views_key) if views_key in episode.keys() else None
-    if views is not None:
-        check_shape(views_key, views, (T, None, 3, px.shape[-2], px.shape[-1]), 0, dtype=torch.uint8,
-                    where=f"episode {episode_id} {views_key}")
-        if not torch.equal(views[:, 0], px):
-            raise ValueError(f"episode {episode_id}: {views_key}[:, 0] must be {pixels_key} (view 0 is the tracked camera)")
-    offsets = torch.as_tensor(frame_offset).reshape(-1)
-    n_views = 1 if views is None else views.shape[1]
-    if frames == "index" and len(offsets) != n_views:
-        raise ValueError(f"episode {episode_id}: frame_offset: expected one offset per view ({n_views}), "
-                         f"got {offsets.tolist()}")
-    if frames == "pixels":
-        out[K.PIXELS_HISTORY] = px[idx["history_index"]] if views is None else views[idx["history_index"]]
-        out[K.FUTURE_PIXELS] = px[idx["future_index"]]
-    elif frames == "index":
-        hist = idx["history_index"]
-        out[K.PIXELS_HISTORY + "_index"] = hist + offsets[0] if views is None else hist[..., None] + offsets
-        out[K.FUTURE_PIXELS + "_index"] = idx["future_index"] + offsets[0]
-    else:
-        raise ValueError(f"frames: expected 'pixels' or 'index', got {frames!r}")
+    out.update(_frame_keys(px, views, idx, frames, frame_offset, episode_id, pixels_key, views_key))
     if has_action:
         act = episode.get(action_key)
         check_shape(action_key, act, (T, action_dim), 0, where=f"episode {episode_id} {action_key}")
@@ -299,13 +318,5 @@ def build_window_samples(episode: TensorDict, window_tracks: TensorDict | None, 
             raise ValueError(f"episode {episode_id}: action-free episode needs action_dim for the zero action_chunk")
         out[K.ACTION_CHUNK] = torch.zeros(n, spec.action_horizon, action_dim)
     if window_tracks is not None:
-        if window_tracks.batch_size[0] != n or not torch.equal(window_tracks["step"], idx["step"]):
-            raise ValueError(f"episode {episode_id}: window_tracks step: expected anchors {idx['step'].tolist()[:5]}... "
-                             f"(n={n}), got n={window_tracks.batch_size[0]}")
-        check_shape(K.TRACKS, window_tracks[K.TRACKS], (n, spec.track_horizon, None, 2), 0,
-                    where=f"episode {episode_id} {K.TRACKS}")
-        for k in (K.TRACKS, K.VISIBILITY, K.TRACK_MASK):
-            out[k] = window_tracks[k]
-        if not torch.equal(window_tracks[K.TRACK_MASK], idx["track_mask"]):
-            raise ValueError(f"episode {episode_id}: cached track_mask disagrees with the window arithmetic")
+        out.update(_track_keys(window_tracks, idx, spec, episode_id))
     return TensorDict(out, [n])
