@@ -17,8 +17,7 @@ Example:
     >>> import tempfile, torch
     >>> from tensordict import TensorDict
     >>> from jopat_rl import JOPATConfig
-    >>> from jopat_rl.data.sources import EpisodeListSource
-    >>> from jopat_rl.data.windows import WindowSpec
+    >>> from jopat_rl.data import EpisodeListSource, WindowSpec
     >>> frames = torch.randint(0, 255, (24, 3, 32, 32), dtype=torch.uint8)
     >>> src = EpisodeListSource([TensorDict({"pixels": frames, "action": torch.randn(24, 4)}, [24])])
     >>> work = tempfile.mkdtemp()
