@@ -155,17 +155,22 @@ def window_indices(num_frames: int, spec: WindowSpec, anchors: torch.Tensor | No
 
 def compute_window_tracks(frames, tracker: Callable, queries: torch.Tensor, spec: WindowSpec,
                           anchors: torch.Tensor | None = None, episode: str | int = "?",
-                          progress: Callable[[int], None] | None = None) -> TensorDict:
-    """Run ``tracker(frames[t : t+H_p+1], queries)`` for every anchor ``t``.
+                          progress: Callable[[int], None] | None = None, batched: bool = False) -> TensorDict:
+    """The tracks of every anchor ``t``'s window ``frames[t : t+H_p+1]``.
 
     ``frames`` is anything sliceable along time that the tracker accepts (uint8 ``[T, 3, H, W]``
     for image trackers, a list of ``SimFrame`` for the simulator tracker). Returns a TensorDict
     ``[n]`` with ``tracks`` ``[n, H_p, N, 2]``, ``visibility`` ``[n, H_p, N]``, ``track_mask`` ``[n, H_p]``
-    and ``step`` ``[n]``; steps past the episode end repeat the last tracked step.
+    and ``step`` ``[n]``; steps past the episode end repeat the last tracked step. One
+    ``tracker(window, queries)`` call per anchor, or, with ``batched=True`` and a tracker that has
+    ``track_windows`` (CoTracker3: one model call covers many anchors), one call for all of them:
+    the same TensorDict either way.
     """
     T = len(frames)
     if anchors is None:
         anchors = anchor_steps(T, spec, episode)
+    if batched and hasattr(tracker, "track_windows"):
+        return _batched_window_tracks(frames, tracker, queries, spec, anchors, episode)
     Hp = spec.track_horizon
     n, N = len(anchors), queries.shape[0]
     tracks = torch.empty(n, Hp, N, 2)
@@ -183,6 +188,63 @@ def compute_window_tracks(frames, tracker: Callable, queries: torch.Tensor, spec
         if progress is not None:
             progress(1)
     return TensorDict({K.TRACKS: tracks, K.VISIBILITY: vis, K.TRACK_MASK: mask, "step": anchors.clone()}, [n])
+
+
+def _batched_window_tracks(frames, tracker, queries, spec: WindowSpec, anchors, episode) -> TensorDict:
+    """:func:`compute_window_tracks` through ``tracker.track_windows`` (reference frame included)."""
+    T, Hp = len(frames), spec.track_horizon
+    res = tracker.track_windows(frames, queries, anchors, Hp)  # [n, Hp + 1, N, 2] incl. the reference frame
+    n, N = len(anchors), queries.shape[0]
+    if tuple(res.tracks.shape) != (n, Hp + 1, N, 2) or tuple(res.visibility.shape) != (n, Hp + 1, N):
+        raise ValueError(f"{tracker.name}.track_windows: expected tracks [{n}, {Hp + 1}, {N}, 2] and visibility "
+                         f"[{n}, {Hp + 1}, {N}], got {tuple(res.tracks.shape)} and {tuple(res.visibility.shape)}")
+    valid = (T - 1 - anchors).clamp(max=Hp)  # tracked future steps per anchor
+    if (valid < 1).any():
+        raise ShortEpisodeError(f"episode {episode}: an anchor has no future frame (T={T})")
+    steps = torch.arange(1, Hp + 1)
+    src = torch.minimum(steps[None], valid[:, None])  # steps past the end repeat the last tracked one
+    idx = src[:, :, None].expand(n, Hp, N)
+    tracks = res.tracks.gather(1, idx[..., None].expand(n, Hp, N, 2))
+    vis = res.visibility.gather(1, idx)
+    mask = steps[None] <= valid[:, None]
+    return TensorDict({K.TRACKS: tracks, K.VISIBILITY: vis, K.TRACK_MASK: mask, "step": anchors.clone()}, [n])
+
+
+def _frame_keys(px: torch.Tensor, views: torch.Tensor | None, idx: TensorDict, frames: str, frame_offset,
+                episode_id, pixels_key: str, views_key: str) -> dict:
+    """The windows' frames (``frames="pixels"``) or frame-store indices (``"index"``), every view's history."""
+    T = px.shape[0]
+    if views is not None:
+        check_shape(views_key, views, (T, None, 3, px.shape[-2], px.shape[-1]), 0, dtype=torch.uint8,
+                    where=f"episode {episode_id} {views_key}")
+        if not torch.equal(views[:, 0], px):
+            raise ValueError(f"episode {episode_id}: {views_key}[:, 0] must be {pixels_key} (view 0 is the tracked camera)")
+    offsets = torch.as_tensor(frame_offset).reshape(-1)
+    n_views = 1 if views is None else views.shape[1]
+    if frames == "index" and len(offsets) != n_views:
+        raise ValueError(f"episode {episode_id}: frame_offset: expected one offset per view ({n_views}), "
+                         f"got {offsets.tolist()}")
+    if frames == "pixels":
+        return {K.PIXELS_HISTORY: px[idx["history_index"]] if views is None else views[idx["history_index"]],
+                K.FUTURE_PIXELS: px[idx["future_index"]]}
+    if frames == "index":
+        hist = idx["history_index"]
+        return {K.PIXELS_HISTORY + "_index": hist + offsets[0] if views is None else hist[..., None] + offsets,
+                K.FUTURE_PIXELS + "_index": idx["future_index"] + offsets[0]}
+    raise ValueError(f"frames: expected 'pixels' or 'index', got {frames!r}")
+
+
+def _track_keys(window_tracks: TensorDict, idx: TensorDict, spec: WindowSpec, episode_id) -> dict:
+    """The windows' tracks, visibility and track mask, checked against the window arithmetic."""
+    n = idx.batch_size[0]
+    if window_tracks.batch_size[0] != n or not torch.equal(window_tracks["step"], idx["step"]):
+        raise ValueError(f"episode {episode_id}: window_tracks step: expected anchors {idx['step'].tolist()[:5]}... "
+                         f"(n={n}), got n={window_tracks.batch_size[0]}")
+    check_shape(K.TRACKS, window_tracks[K.TRACKS], (n, spec.track_horizon, None, 2), 0,
+                where=f"episode {episode_id} {K.TRACKS}")
+    if not torch.equal(window_tracks[K.TRACK_MASK], idx["track_mask"]):
+        raise ValueError(f"episode {episode_id}: cached track_mask disagrees with the window arithmetic")
+    return {k: window_tracks[k] for k in (K.TRACKS, K.VISIBILITY, K.TRACK_MASK)}
 
 
 def build_window_samples(episode: TensorDict, window_tracks: TensorDict | None, spec: WindowSpec,
@@ -246,25 +308,7 @@ def build_window_samples(episode: TensorDict, window_tracks: TensorDict | None, 
         check_shape(state_key, st, (T, None), 0, where=f"episode {episode_id} {state_key}")
         out[K.STATE] = st[idx["step"]].float()
     views = episode.get(views_key) if views_key in episode.keys() else None
-    if views is not None:
-        check_shape(views_key, views, (T, None, 3, px.shape[-2], px.shape[-1]), 0, dtype=torch.uint8,
-                    where=f"episode {episode_id} {views_key}")
-        if not torch.equal(views[:, 0], px):
-            raise ValueError(f"episode {episode_id}: {views_key}[:, 0] must be {pixels_key} (view 0 is the tracked camera)")
-    offsets = torch.as_tensor(frame_offset).reshape(-1)
-    n_views = 1 if views is None else views.shape[1]
-    if frames == "index" and len(offsets) != n_views:
-        raise ValueError(f"episode {episode_id}: frame_offset: expected one offset per view ({n_views}), "
-                         f"got {offsets.tolist()}")
-    if frames == "pixels":
-        out[K.PIXELS_HISTORY] = px[idx["history_index"]] if views is None else views[idx["history_index"]]
-        out[K.FUTURE_PIXELS] = px[idx["future_index"]]
-    elif frames == "index":
-        hist = idx["history_index"]
-        out[K.PIXELS_HISTORY + "_index"] = hist + offsets[0] if views is None else hist[..., None] + offsets
-        out[K.FUTURE_PIXELS + "_index"] = idx["future_index"] + offsets[0]
-    else:
-        raise ValueError(f"frames: expected 'pixels' or 'index', got {frames!r}")
+    out.update(_frame_keys(px, views, idx, frames, frame_offset, episode_id, pixels_key, views_key))
     if has_action:
         act = episode.get(action_key)
         check_shape(action_key, act, (T, action_dim), 0, where=f"episode {episode_id} {action_key}")
@@ -274,13 +318,5 @@ def build_window_samples(episode: TensorDict, window_tracks: TensorDict | None, 
             raise ValueError(f"episode {episode_id}: action-free episode needs action_dim for the zero action_chunk")
         out[K.ACTION_CHUNK] = torch.zeros(n, spec.action_horizon, action_dim)
     if window_tracks is not None:
-        if window_tracks.batch_size[0] != n or not torch.equal(window_tracks["step"], idx["step"]):
-            raise ValueError(f"episode {episode_id}: window_tracks step: expected anchors {idx['step'].tolist()[:5]}... "
-                             f"(n={n}), got n={window_tracks.batch_size[0]}")
-        check_shape(K.TRACKS, window_tracks[K.TRACKS], (n, spec.track_horizon, None, 2), 0,
-                    where=f"episode {episode_id} {K.TRACKS}")
-        for k in (K.TRACKS, K.VISIBILITY, K.TRACK_MASK):
-            out[k] = window_tracks[k]
-        if not torch.equal(window_tracks[K.TRACK_MASK], idx["track_mask"]):
-            raise ValueError(f"episode {episode_id}: cached track_mask disagrees with the window arithmetic")
+        out.update(_track_keys(window_tracks, idx, spec, episode_id))
     return TensorDict(out, [n])

@@ -46,7 +46,7 @@ def check_model(c):
         return None
     overrides = OmegaConf.to_container(overrides, resolve=True)
     preset = overrides.pop("preset", "tiny")
-    if overrides.get("action_dim", 0) is None:  # null: taken from the data (stages.cfg_model)
+    if overrides.get("action_dim", 0) is None:  # null: taken from the data (stages.model_config)
         overrides.pop("action_dim")
     if preset not in PRESETS:
         c.add(f"model.preset: expected one of {list(PRESETS)}, got {preset!r}")
