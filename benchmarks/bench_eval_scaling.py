@@ -30,7 +30,7 @@ def _setups(size: int, mw_steps: int, lb_steps: int) -> dict:
     from jopat_rl import JOPATConfig
     from jopat_rl.envs.libero import libero_instruction
     from jopat_rl.envs.metaworld import make_metaworld_env
-    from jopat_rl.evaluation.parallel import libero_init_state, seed_episode
+    from jopat_rl.evaluation import libero_init_state, seed_episode
 
     def metaworld():
         cfg = JOPATConfig.tiny(depth=1, image_size=size)
@@ -47,13 +47,13 @@ def _setups(size: int, mw_steps: int, lb_steps: int) -> dict:
 
 
 def run_one(policy, factory, begin, task, steps, episodes, workers, batched, preload):
-    from jopat_rl.evaluation.parallel import episode_specs, evaluate_parallel
+    from jopat_rl.evaluation import episode_specs, evaluate
 
     log = f"/tmp/bench_eval_scaling_{os.getpid()}_{time.time_ns()}.jsonl"
     specs = episode_specs([task], [0], episodes, steps)
     t0 = time.perf_counter()
-    evaluate_parallel(policy, specs, factory, num_workers=workers, batched=batched, begin_episode=begin,
-                      results_path=log, progress=False, preload=preload)
+    evaluate(policy, factory, specs, num_workers=workers, batched=batched, begin_episode=begin,
+             results_path=log, progress=False, preload=preload)
     wall = time.perf_counter() - t0
     from jopat_rl.evaluation.episode_log import EpisodeLog
 

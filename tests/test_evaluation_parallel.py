@@ -1,4 +1,4 @@
-"""The parallel evaluator (jopat_rl.evaluation.parallel): batched workers give the serial results, a SIGKILLed
+"""The evaluator over worker processes (jopat_rl.evaluation.evaluate with specs): batched workers give the serial results, a SIGKILLed
 run resumes with every episode once, a crashed worker is a recorded fault, and the LIBERO protocol path."""
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ import torch
 
 from jopat_rl.envs.metaworld import make_metaworld_env
 from jopat_rl.envs.perturbations.faults import SimFault
+from jopat_rl.evaluation import EpisodeSpec, episode_specs, evaluate
 from jopat_rl.evaluation.episode_log import EpisodeLog
-from jopat_rl.evaluation.parallel import EpisodeSpec, episode_specs, evaluate_parallel
 from jopat_rl.experts import make_metaworld_expert
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,10 +43,10 @@ def test_two_batched_workers_give_the_serial_episodes(tmp_path):
     """Same specs: 2 workers with one batched policy call per step == 1 worker with one call per env and step,
     episode by episode (success, length and summed shaped reward, which is a function of the whole trajectory)."""
     specs = episode_specs(TASKS, seeds=[3], episodes=3, max_steps=80)
-    serial = evaluate_parallel(_experts(), specs, STATE_ONLY, num_workers=1, batched=False,
-                               results_path=tmp_path / "serial.jsonl", **FAST)
-    parallel = evaluate_parallel(_experts(), specs, STATE_ONLY, num_workers=2, batched=True,
-                                 results_path=tmp_path / "parallel.jsonl", **FAST)
+    serial = evaluate(_experts(), STATE_ONLY, specs, num_workers=1, batched=False,
+                      results_path=tmp_path / "serial.jsonl", **FAST)
+    parallel = evaluate(_experts(), STATE_ONLY, specs, num_workers=2, batched=True,
+                        results_path=tmp_path / "parallel.jsonl", **FAST)
     assert _outcomes(parallel) == _outcomes(serial)
     a, b = _records(tmp_path / "serial.jsonl"), _records(tmp_path / "parallel.jsonl")
     assert sorted(a) == sorted(b) == sorted(s.key for s in specs)
@@ -71,8 +71,8 @@ def test_jopat_policy_batched_parallel_equals_serial_with_per_episode_noise(tmp_
     specs = episode_specs(["reach-v3"], seeds=[0], episodes=3, max_steps=20)  # 20 steps: 3 replans of 8
     runs = {}
     for name, workers, batched in (("serial", 1, False), ("parallel", 2, True)):
-        evaluate_parallel(policy, specs, factory, num_workers=workers, batched=batched,
-                          results_path=tmp_path / f"{name}.jsonl", **FAST)
+        evaluate(policy, factory, specs, num_workers=workers, batched=batched,
+                 results_path=tmp_path / f"{name}.jsonl", **FAST)
         runs[name] = _records(tmp_path / f"{name}.jsonl")
     for k, rec in runs["serial"].items():
         assert (runs["parallel"][k]["length"], runs["parallel"][k]["success"]) == (rec["length"], rec["success"])
@@ -80,8 +80,8 @@ def test_jopat_policy_batched_parallel_equals_serial_with_per_episode_noise(tmp_
     assert len({round(r["reward"], 4) for r in runs["serial"].values()}) == len(specs)
     policy.actor.noise_key = None  # the control: one generator shared by all episodes, drawn in batch order
     for name, workers, batched in (("shared-serial", 1, False), ("shared-parallel", 2, True)):
-        evaluate_parallel(policy, specs, factory, num_workers=workers, batched=batched,
-                          results_path=tmp_path / f"{name}.jsonl", **FAST)
+        evaluate(policy, factory, specs, num_workers=workers, batched=batched,
+                 results_path=tmp_path / f"{name}.jsonl", **FAST)
         runs[name] = _records(tmp_path / f"{name}.jsonl")
     assert any(runs["shared-parallel"][k]["reward"] != pytest.approx(r["reward"], rel=1e-5)
                for k, r in runs["shared-serial"].items())
@@ -91,11 +91,11 @@ _KILL_SCRIPT = """
 import sys
 from functools import partial
 from jopat_rl.envs.metaworld import make_metaworld_env
-from jopat_rl.evaluation.parallel import episode_specs, evaluate_parallel
+from jopat_rl.evaluation import episode_specs, evaluate
 from jopat_rl.experts import make_metaworld_expert
 specs = episode_specs(["push-v3"], seeds=[5], episodes=int(sys.argv[2]), max_steps=120)
-evaluate_parallel({"push-v3": make_metaworld_expert("push-v3")}, specs, partial(make_metaworld_env, pixels=False),
-                  num_workers=1, results_path=sys.argv[1], run_id="kill-test", progress=False)
+evaluate({"push-v3": make_metaworld_expert("push-v3")}, partial(make_metaworld_env, pixels=False), specs,
+         num_workers=1, results_path=sys.argv[1], run_id="kill-test", progress=False)
 """
 
 
@@ -118,11 +118,10 @@ def test_sigkill_mid_evaluation_resumes_with_every_episode_once(tmp_path):
     assert 2 <= before < n, f"the kill should land mid-way, found {before} of {n} episodes recorded"
     specs = episode_specs(["push-v3"], seeds=[5], episodes=n, max_steps=120)
     experts = {"push-v3": make_metaworld_expert("push-v3")}
-    resumed = evaluate_parallel(experts, specs, STATE_ONLY, num_workers=1, results_path=log, run_id="kill-test",
-                                **FAST)
+    resumed = evaluate(experts, STATE_ONLY, specs, num_workers=1, results_path=log, run_id="kill-test", **FAST)
     keys = [json.loads(line)["key"] for line in log.read_text().splitlines() if line.strip().endswith("}")]
     assert sorted(keys) == sorted(s.key for s in specs)  # every episode exactly once
-    reference = evaluate_parallel(experts, specs, STATE_ONLY, num_workers=1, **FAST)
+    reference = evaluate(experts, STATE_ONLY, specs, num_workers=1, **FAST)
     assert _outcomes(resumed) == _outcomes(reference)
     assert resumed["push-v3"].successes == reference["push-v3"].successes
 
@@ -135,7 +134,7 @@ def test_a_crashing_worker_is_a_recorded_fault_and_the_evaluation_completes(tmp_
                        perturbations=[SimFault(kind="segfault", at_step=3, episodes=(1,))])
     specs = episode_specs(["reach-v3"], seeds=[2], episodes=5, max_steps=80)
     experts = {"reach-v3": make_metaworld_expert("reach-v3")}
-    report = evaluate_parallel(experts, specs, crashing, num_workers=2, results_path=tmp_path / "e.jsonl", **FAST)
+    report = evaluate(experts, crashing, specs, num_workers=2, results_path=tmp_path / "e.jsonl", **FAST)
     recs = _records(tmp_path / "e.jsonl")
     faults = {k: r for k, r in recs.items() if r["fault"]}
     assert sorted(recs) == sorted(s.key for s in specs)
@@ -144,7 +143,7 @@ def test_a_crashing_worker_is_a_recorded_fault_and_the_evaluation_completes(tmp_
     result = report["reach-v3"]
     assert result.num_faults == len(faults) and result.episodes == len(specs)
     assert "| Faults |" in report.table() and f"| {len(faults)} |" in report.table()
-    clean = _records_of(evaluate_parallel(experts, specs, STATE_ONLY, num_workers=1, **FAST), specs)
+    clean = _records_of(evaluate(experts, STATE_ONLY, specs, num_workers=1, **FAST), specs)
     for k, r in recs.items():
         if not r["fault"]:
             assert (r["success"], r["length"]) == clean[k]
@@ -163,10 +162,10 @@ def _records_of(report, specs) -> dict:
 def test_bad_specs_and_a_failing_factory_are_named(tmp_path):
     spec = EpisodeSpec("reach-v3", 0, 0, 10)
     with pytest.raises(ValueError, match="unique"):
-        evaluate_parallel(_experts(), [spec, spec], STATE_ONLY, **FAST)
+        evaluate(_experts(), STATE_ONLY, [spec, spec], **FAST)
     with pytest.raises(RuntimeError, match="env_factory failed for task 'no-such-task-v3'"):
-        evaluate_parallel({"no-such-task-v3": make_metaworld_expert("reach-v3")},
-                          [EpisodeSpec("no-such-task-v3", 0, 0, 10)], STATE_ONLY, **FAST)
+        evaluate({"no-such-task-v3": make_metaworld_expert("reach-v3")}, STATE_ONLY,
+                 [EpisodeSpec("no-such-task-v3", 0, 0, 10)], **FAST)
 
 
 @pytest.mark.slow
@@ -242,7 +241,7 @@ def test_the_evaluate_recipe_expert_baseline_plays_the_policy_s_own_layouts():
     env (``make_eval_env_factory``) start every spec from the same layout, and the expert plays exactly those
     specs. Control: another spec is another layout, so equal states are not a property of every reset."""
     from jopat_rl import JOPATConfig
-    from jopat_rl.evaluation.parallel import seed_episode
+    from jopat_rl.evaluation import seed_episode
     from recipes.common import builders
 
     specs = episode_specs(["reach-v3"], seeds=[100], episodes=2, max_steps=30)
@@ -259,6 +258,6 @@ def test_the_evaluate_recipe_expert_baseline_plays_the_policy_s_own_layouts():
     assert not torch.equal(starts[0], starts[1])
 
     expert, rnd = builders.evaluate_baselines("reach-v3", [100], 2, 30, specs=specs)
-    alone = evaluate_parallel(_experts(), specs, STATE_ONLY, **FAST)["reach-v3"]
+    alone = evaluate(_experts(), STATE_ONLY, specs, **FAST)["reach-v3"]
     assert expert.episodes == 2 and (expert.success_flags, expert.lengths) == (alone.success_flags, alone.lengths)
     assert rnd.episodes == 2

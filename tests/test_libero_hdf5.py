@@ -372,7 +372,7 @@ def test_libero_hdf5_whole_chain_trains_and_evaluates_with_the_task(tmp_path, on
     from jopat_rl.data.track_cache import TrackCache, extract_tracks
     from jopat_rl.data.windows import WindowSpec
     from jopat_rl.envs.libero import make_libero_env
-    from jopat_rl.evaluation.loop import evaluate
+    from jopat_rl.evaluation import evaluate
     from jopat_rl.training.trainer import TrainConfig, train
     from recipes.common import builders
 

@@ -274,20 +274,19 @@ def evaluate_baselines(task: str, seeds: Sequence[int], episodes: int, max_steps
                        random_episodes: int | None = None, specs=None, num_workers: int = 1):
     """The scripted expert and a uniform-random policy on the same held-out seeds (state-only env).
 
-    With ``specs`` (the :class:`~jopat_rl.evaluation.parallel.EpisodeSpec` list a policy was evaluated on by
-    :func:`~jopat_rl.evaluation.parallel.evaluate_parallel`), the expert plays exactly those episodes of
+    With ``specs`` (the :class:`~jopat_rl.evaluation.EpisodeSpec` list a policy was evaluated on by
+    :func:`~jopat_rl.evaluation.evaluate`), the expert plays exactly those episodes of
     ``task``, so that it pairs with that policy episode by episode. The random policy always runs through
     :func:`~jopat_rl.evaluation.evaluate` (its actions come from the global generator, not per episode)."""
     from jopat_rl.envs.metaworld import make_metaworld_env
     from jopat_rl.evaluation import evaluate
-    from jopat_rl.evaluation.parallel import evaluate_parallel
     from jopat_rl.experts import make_metaworld_expert
 
     factory = partial(make_metaworld_env, pixels=False, max_steps=max_steps)
     if specs is not None:
         mine = [s for s in specs if s.task == task]
-        expert = evaluate_parallel({task: make_metaworld_expert(task)}, mine, factory, num_workers=num_workers,
-                                   progress=False)
+        expert = evaluate({task: make_metaworld_expert(task)}, factory, mine, num_workers=num_workers,
+                          progress=False)
     else:
         expert = evaluate({task: make_metaworld_expert(task)}, factory, episodes=episodes, seeds=seeds,
                           frames_per_batch=max_steps)

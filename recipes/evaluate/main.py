@@ -3,10 +3,11 @@
     python -m recipes.evaluate.main checkpoint=runs/quickstart/finetune/model_ema.pt eval.num_workers=2
     python -m recipes.evaluate.main --config-name=libero checkpoint=... eval.num_workers=15
 
-The episodes run through the parallel evaluator (:func:`jopat_rl.evaluation.parallel.evaluate_parallel`):
+The episodes run through the evaluator's worker processes (:func:`jopat_rl.evaluation.evaluate` with specs):
 ``eval.num_workers`` simulator processes, one batched policy call per step, every finished episode appended
 to ``run_dir/episodes.jsonl`` (a rerun of the same command resumes; a crashed simulator is a recorded
-fault). ``eval.video=true`` takes the in-process collector path (:func:`jopat_rl.evaluation.evaluate`), which
+fault). ``eval.video=true`` takes the in-process collector path (:func:`jopat_rl.evaluation.evaluate` without
+specs), which
 can attach a video recorder to its envs.
 """
 
@@ -19,8 +20,7 @@ def run(cfg) -> dict:
     from omegaconf import OmegaConf
 
     from jopat_rl.atomic import atomic_write_text
-    from jopat_rl.evaluation import evaluate
-    from jopat_rl.evaluation.parallel import episode_specs, evaluate_parallel, libero_init_state, seed_episode
+    from jopat_rl.evaluation import episode_specs, evaluate, libero_init_state, seed_episode
     from recipes.common import builders, stages
     from recipes.common.report import success_table, write_json
     from recipes.evaluate import utils
@@ -38,11 +38,10 @@ def run(cfg) -> dict:
                           num_envs=cfg.eval.num_envs, parallel=False, progress=True,
                           frames_per_batch=int(max_steps), video_dir=run_dir / "videos")
     else:
-        report = evaluate_parallel(policy, utils.episodes(cfg, task_list), factory,
-                                   num_workers=int(cfg.eval.num_workers),
-                                   begin_episode=libero_init_state if cfg.env.kind == "libero" else seed_episode,
-                                   results_path=run_dir / "episodes.jsonl", run_id=utils.run_identity(cfg, model),
-                                   progress=True)
+        report = evaluate(policy, factory, utils.episodes(cfg, task_list), num_workers=int(cfg.eval.num_workers),
+                          begin_episode=libero_init_state if cfg.env.kind == "libero" else seed_episode,
+                          results_path=run_dir / "episodes.jsonl", run_id=utils.run_identity(cfg, model),
+                          progress=True)
     rows = {f"JOPAT {t}": r for t, r in report.results.items()}
     if cfg.env.kind == "metaworld" and cfg.eval.baselines:
         # the expert plays the first eval.baseline_episodes of JOPAT's own episodes (same layouts, paired)

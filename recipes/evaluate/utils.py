@@ -79,7 +79,7 @@ def check_action_dim(factory, model, checkpoint):
 
 
 # The factories are small picklable classes, not closures: the parallel evaluator builds the envs in its
-# worker processes (jopat_rl.evaluation.parallel), which receive the factory by pickling.
+# worker processes (jopat_rl.evaluation.workers), which receive the factory by pickling.
 @dataclass
 class CheckedFactory:
     """``factory(**kwargs)``, refusing an env whose action size is not the checkpoint's ``action_dim``."""
@@ -125,7 +125,7 @@ class LiberoFactory:
     (``max_steps=None``) and 10 settle steps; one multi-task model for every task of the suites: a
     task-conditioned model gets this task's ``task_index`` from the env (its instruction's index in
     ``model_cfg.task_names``). The init state walks the 50 fixed ones (``"cycle"``); the parallel evaluator
-    fixes it per episode (:func:`jopat_rl.evaluation.parallel.libero_init_state`)."""
+    fixes it per episode (:func:`jopat_rl.evaluation.libero_init_state`)."""
 
     model_cfg: object
     max_steps: int | None = None
@@ -171,10 +171,10 @@ def _env_factory(cfg, model):
 
 
 def episodes(cfg, task_list):
-    """The evaluation's :class:`~jopat_rl.evaluation.parallel.EpisodeSpec` list: LIBERO's protocol (each task's
+    """The evaluation's :class:`~jopat_rl.evaluation.EpisodeSpec` list: LIBERO's protocol (each task's
     first ``eval.episodes`` fixed init states, the first ``eval.seeds``, the suite step limits), else
     ``eval.episodes`` per task and seed at ``env.max_steps``."""
-    from jopat_rl.evaluation.parallel import episode_specs, libero_episode_specs
+    from jopat_rl.evaluation import episode_specs, libero_episode_specs
 
     if cfg.env.kind == "libero":
         return libero_episode_specs(task_list, init_states=int(cfg.eval.episodes), seed=int(cfg.eval.seeds[0]),

@@ -30,7 +30,7 @@ class SimFault(Perturbation):
     :class:`InjectedSimFault` (``kind="raise"``), write NaN into ``qpos`` (``kind="nan"``;
     MuJoCo then warns ``mjWARN_BADQPOS`` and resets the state), or kill the process with ``SIGSEGV``
     (``kind="segfault"``: a simulator crash no in-process guard survives, for the parallel evaluator's
-    worker restart, :mod:`jopat_rl.evaluation.parallel`)."""
+    worker restart, :mod:`jopat_rl.evaluation.workers`)."""
 
     name: str = "fault"
     kind: str = "raise"

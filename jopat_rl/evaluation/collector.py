@@ -1,21 +1,23 @@
-"""The evaluation loop: complete episodes through a TorchRL collector, per task and seed.
+"""The collector protocol of :func:`~jopat_rl.evaluation.evaluate` (called without ``specs``): complete
+episodes through a TorchRL collector, per task and seed, in this process.
 
-:func:`evaluate` runs a policy on one or more tasks through a TorchRL
-:class:`~torchrl.collectors.Collector` that yields complete trajectories
-(``trajs_per_batch``), optionally over ``num_envs`` parallel envs, for every seed in
-``seeds``, and returns an :class:`EvalReport`.
+:func:`collect_report` runs a policy on one or more tasks through a TorchRL
+:class:`~torchrl.collectors.Collector` that yields complete trajectories (``trajs_per_batch``), optionally
+over ``num_envs`` parallel envs, for every seed in ``seeds``, and returns an :class:`EvalReport`.
 
-It runs in this process (``ParallelEnv`` workers step in lockstep and one crash ends the batch), which suits
-small evaluations, the in-training ones and videos. Benchmark-scale runs (LIBERO's 2,000 episodes) go through
-:func:`jopat_rl.evaluation.parallel.evaluate_parallel`: restartable worker processes, a batched policy,
-a resumable per-episode log. The two share the fault wrapper and the report types; an episode's definition
-differs (here: consecutive episodes of one env per seed; there: one independently seeded episode per spec).
+Its episodes are consecutive episodes of one env per seed, with the policy's own noise stream over all of
+them (``ParallelEnv``/``SerialEnv`` workers step in lockstep and one crash ends the batch): the in-training
+evaluations, the random baseline and videos. Benchmark-scale runs (LIBERO's 2,000 episodes) give
+:func:`~jopat_rl.evaluation.evaluate` a list of specs instead: restartable worker processes, a batched
+policy, a resumable per-episode log, one independently seeded episode per spec. The two share the fault
+wrapper and the report types.
 
 Example (state-only Meta-World with the scripted expert, about 2 s):
     >>> import os; os.environ.setdefault("MUJOCO_GL", "egl")
     'egl'
     >>> from functools import partial
     >>> from jopat_rl.envs.metaworld import make_metaworld_env
+    >>> from jopat_rl.evaluation import evaluate
     >>> from jopat_rl.experts import make_metaworld_expert
     >>> report = evaluate({"reach-v3": make_metaworld_expert("reach-v3")},
     ...                   partial(make_metaworld_env, pixels=False), episodes=3, seeds=[0])
@@ -41,7 +43,7 @@ from jopat_rl.evaluation.results import EvalReport, TaskResult
 from jopat_rl.keys import PIXELS, SUCCESS, TASK_INDEX
 from jopat_rl.loggers import MP4Logger
 
-__all__ = ["evaluate", "episode_stats"]
+__all__ = ["collect_report", "episode_stats"]
 
 
 def episode_stats(batch: TensorDictBase, success_key=("next", SUCCESS)) -> tuple[list[bool], list[int]]:
@@ -80,7 +82,7 @@ def _build_env(env_factory: Callable[..., EnvBase], task, seed: int, num_envs: i
     return cls(num_envs, [make(i) for i in range(num_envs)]), guards
 
 
-def evaluate(
+def collect_report(
     policy,
     env_factory: Callable[..., EnvBase],
     episodes: int = 50,
@@ -127,18 +129,9 @@ def evaluate(
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    if isinstance(policy, Mapping):
-        policies = dict(policy)
-        tasks = list(tasks) if tasks is not None else list(policies)
-        missing = [t for t in tasks if t not in policies]
-        if missing:
-            raise KeyError(f"no policy for tasks {missing}; policy mapping has {list(policies)}")
-    else:
-        tasks = list(tasks) if tasks is not None else [None]
-        policies = {t: policy for t in tasks}
-
+    policies = _policies_per_task(policy, tasks)
     results: dict[str, TaskResult] = {}
-    for task in tasks:
+    for task in policies:
         flags: list[bool] = []
         lengths: list[int] = []
         faults: list[str] = []
@@ -148,28 +141,7 @@ def evaluate(
             recorder = None
             if video_dir is not None:
                 env, recorder = _attach_recorder(env, video_dir, f"{task or 'env'}_seed{seed}", video_key)
-            pol = policies[task]
-            if isinstance(pol, str):
-                if pol != "random":
-                    raise ValueError(f"policy strings: only 'random' is known, got {pol!r}")
-                pol = RandomPolicy(env.full_action_spec)
-            _check_task_key(env, pol, task)
-            collector = Collector(
-                env,
-                pol,
-                frames_per_batch=frames_per_batch,
-                total_frames=-1,
-                trajs_per_batch=episodes,
-                traj_format="cat",
-            )
-            try:
-                batch = next(iter(collector))
-            finally:
-                collector.shutdown()
-                if recorder is not None:
-                    recorder.dump()
-                if not env.is_closed:
-                    env.close()
+            batch = _collect(env, _resolve_policy(policies[task], env), task, episodes, frames_per_batch, recorder)
             if success_key not in batch.keys(True):
                 raise KeyError(f"the env must output {success_key!r}; the batch has {list(batch.keys(True, True))}")
             f, lens = episode_stats(batch, success_key)
@@ -183,6 +155,43 @@ def evaluate(
         name = task if task is not None else "env"
         results[name] = TaskResult.from_episodes(name, flags, lengths, time.perf_counter() - t0, faults)
     return EvalReport(results)
+
+
+def _policies_per_task(policy, tasks) -> dict:
+    """``task -> policy`` over ``tasks`` (default: the mapping's keys, or the one task ``None``)."""
+    if isinstance(policy, Mapping):
+        policies = dict(policy)
+        tasks = list(tasks) if tasks is not None else list(policies)
+        missing = [t for t in tasks if t not in policies]
+        if missing:
+            raise KeyError(f"no policy for tasks {missing}; policy mapping has {list(policies)}")
+        return {t: policies[t] for t in tasks}
+    return {t: policy for t in (list(tasks) if tasks is not None else [None])}
+
+
+def _resolve_policy(policy, env: EnvBase):
+    """``"random"``: torchrl's ``RandomPolicy`` over the env's (batched) action spec; a module: itself."""
+    if isinstance(policy, str):
+        if policy != "random":
+            env.close()
+            raise ValueError(f"policy strings: only 'random' is known, got {policy!r}")
+        return RandomPolicy(env.full_action_spec)
+    return policy
+
+
+def _collect(env: EnvBase, policy, task, episodes: int, frames_per_batch: int, recorder) -> TensorDictBase:
+    """The first batch of ``episodes`` complete trajectories of ``policy`` on ``env``; the env is closed after."""
+    _check_task_key(env, policy, task)
+    collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=-1,
+                          trajs_per_batch=episodes, traj_format="cat")
+    try:
+        return next(iter(collector))
+    finally:
+        collector.shutdown()
+        if recorder is not None:
+            recorder.dump()
+        if not env.is_closed:
+            env.close()
 
 
 def _check_task_key(env: EnvBase, policy, task) -> None:
