@@ -4,7 +4,10 @@
 tensordict and writes an action chunk ``[K, A]`` in raw action units; on request it also
 writes the sampled tracks (pixels), visibility logits and latents. :func:`make_jopat_policy`
 wraps it in torchrl's ``MultiStepActorWrapper(replan_interval=8)``: the model is called
-once, the first 8 actions of the chunk are executed one per env step, then it replans.
+once, the first 8 actions of the chunk are executed one per env step, then it replans. That wrapper is
+the one chunk executor of the project: the evaluator runs it per env slot
+(:mod:`jopat_rl.evaluation.policy_runner`) and the LeRobot plugin's ``select_action`` carries its state
+from call to call.
 The normalisation statistics live in the world model's buffers, so saving the policy's
 ``state_dict`` (or :meth:`JOPATWorldModel.save`) keeps them.
 
@@ -52,7 +55,7 @@ class JOPATActor(TensorDictModuleBase):
         noise_key: an optional entry of the input holding the DDIM start noise per modality
             (``{"action": [*B, K, A], ...}``, :meth:`JOPATWorldModel.sample_shapes`); present, it replaces the draw
             from ``generator``, so every row can carry its own noise stream (per-episode noise of the parallel
-            evaluator, :mod:`jopat_rl.evaluation.parallel`, independent of how rows are batched).
+            evaluator, :mod:`jopat_rl.evaluation.policy_runner`, independent of how rows are batched).
         fast: sample with the optimised path (``JOPATWorldModel.predict(..., fast=True)``).
         precision: ``"fp32"`` (default), or ``"bf16"`` / ``"auto"`` autocast of the network while
             sampling (:func:`jopat_rl.devices.sampling_autocast`); the DDIM update stays fp32.
@@ -98,13 +101,9 @@ class JOPATActor(TensorDictModuleBase):
         if cfg.task_conditioning != "none":
             self.in_keys.append(task_key)
         self.out_keys = [action_chunk_key]
-        if return_predictions:
-            if cfg.has_track:
-                self.out_keys.append(keys.PRED_TRACKS)
-            if cfg.has_visibility:
-                self.out_keys.append(keys.PRED_VISIBILITY)
-            if cfg.has_latent:
-                self.out_keys.append(keys.PRED_LATENT)
+        if return_predictions:  # what the model samples: its diffused modalities, and the visibility head
+            made = set(world_model.modalities) | ({"visibility"} if cfg.has_visibility else set())
+            self.out_keys += [key for key, name in _PREDICTIONS if name in made]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg = self.world_model.cfg
