@@ -94,20 +94,20 @@ def test_config_registers_and_derives_the_project_config():
     from jopat_rl import JOPATConfig
     from jopat_rl.lerobot import configuration_jopat, modeling_jopat, processor_jopat
 
-    assert PreTrainedConfig.get_choice_class("jopat") is configuration_jopat.JopatConfig
-    assert get_policy_class("jopat") is modeling_jopat.JopatPolicy
+    assert PreTrainedConfig.get_choice_class("jopat") is configuration_jopat.JOPATLeRobotConfig
+    assert get_policy_class("jopat") is modeling_jopat.JOPATLeRobotPolicy
     assert callable(processor_jopat.make_jopat_pre_post_processors)
-    cfg = configuration_jopat.JopatConfig(device="cpu", overrides={"depth": 1, "future_offset": 8})
+    cfg = configuration_jopat.JOPATLeRobotConfig(device="cpu", overrides={"depth": 1, "future_offset": 8})
     assert cfg.jopat_config(action_dim=4) == JOPATConfig.tiny(depth=1, future_offset=8, action_dim=4)
     # frames t-1 .. t + max(H + 1, H_p) = t + 19; actions t .. t + K - 1
     assert cfg.observation_delta_indices == list(range(-1, 20))
     assert cfg.action_delta_indices == list(range(19))
     with pytest.raises(ValueError, match=r"\['dpeth'\] are not JOPATConfig fields"):
-        configuration_jopat.JopatConfig(device="cpu", overrides={"dpeth": 1})
+        configuration_jopat.JOPATLeRobotConfig(device="cpu", overrides={"dpeth": 1})
     with pytest.raises(ValueError, match=r"\['action_dim'\] come from the dataset"):
-        configuration_jopat.JopatConfig(device="cpu", overrides={"action_dim": 3})
+        configuration_jopat.JOPATLeRobotConfig(device="cpu", overrides={"action_dim": 3})
     with pytest.raises(ValueError, match="executed_prefix=30 must lie in"):
-        configuration_jopat.JopatConfig(device="cpu", overrides={"executed_prefix": 30})
+        configuration_jopat.JOPATLeRobotConfig(device="cpu", overrides={"executed_prefix": 30})
 
 
 def test_importing_jopat_rl_does_not_import_lerobot():
@@ -163,13 +163,13 @@ def test_two_cameras_state_and_the_episode_end():
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     from jopat_rl import keys as K
-    from jopat_rl.lerobot.configuration_jopat import JopatConfig
+    from jopat_rl.lerobot.configuration_jopat import JOPATLeRobotConfig
     from jopat_rl.lerobot.modeling_jopat import lerobot_batch_to_jopat
     from jopat_rl.tracks.grid import query_grid
     from jopat_rl.tracks.lucas_kanade import LucasKanadeTracker
 
     wrist = "observation.images.wrist"
-    cfg = JopatConfig(device="cpu", overrides=dict(OVERRIDES), use_state=True, camera_keys=[wrist, CAM],
+    cfg = JOPATLeRobotConfig(device="cpu", overrides=dict(OVERRIDES), use_state=True, camera_keys=[wrist, CAM],
                       input_features={CAM: PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
                                       wrist: PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
                                       "observation.state": PolicyFeature(FeatureType.STATE, (6,))},
@@ -197,7 +197,7 @@ def test_two_cameras_state_and_the_episode_end():
     with pytest.raises(ValueError, match=rf"key '{wrist}': expected a clip \[B, 21, 3, H, W\]"):
         lerobot_batch_to_jopat({**batch, wrist: frames[wrist][:, 0]}, cfg, LucasKanadeTracker(), query_grid(64, 64, 10))
     with pytest.raises(ValueError, match=r"policy.camera_keys \['observation.images.side'\] are not visual"):
-        JopatConfig(device="cpu", camera_keys=["observation.images.side"], input_features=cfg.input_features,
+        JOPATLeRobotConfig(device="cpu", camera_keys=["observation.images.side"], input_features=cfg.input_features,
                     output_features=cfg.output_features).validate_features()
 
 
@@ -230,7 +230,7 @@ def test_select_action_replans_every_executed_prefix(dataset):
         counts.append(policy.replans)
     assert counts == [1, 2, 2, 2, 2, 3, 3, 3, 3]  # a new chunk at steps 4 and 8
     policy.reset()
-    assert policy.replans == 0 and not policy._actions
+    assert policy.replans == 0 and policy._carry is None
     # the TorchRL front door on the same module gives the same chunk for the same noise
     from tensordict import TensorDict
 
@@ -247,14 +247,14 @@ def test_select_action_replans_every_executed_prefix(dataset):
 
 def test_save_pretrained_round_trip(dataset, tmp_path):
     root, _ = dataset
-    from jopat_rl.lerobot.modeling_jopat import JopatPolicy
+    from jopat_rl.lerobot.modeling_jopat import JOPATLeRobotPolicy
 
     policy, _ = _policy(root)
     policy.eval()
     policy.save_pretrained(tmp_path / "p")
     assert sorted(p.name for p in (tmp_path / "p").iterdir()) == ["config.json", "model.safetensors"]
     assert json.loads((tmp_path / "p" / "config.json").read_text())["type"] == "jopat"
-    loaded = JopatPolicy.from_pretrained(tmp_path / "p")
+    loaded = JOPATLeRobotPolicy.from_pretrained(tmp_path / "p")
     assert loaded.jopat_cfg == policy.jopat_cfg
     outs = []
     for p in (policy, loaded):
@@ -269,7 +269,7 @@ def test_save_pretrained_round_trip(dataset, tmp_path):
     state.pop("model.action_head.bias")
     save_file(state, tmp_path / "p" / "model.safetensors")
     with pytest.raises(ValueError, match=r"missing \['action_head.bias'\]"):
-        JopatPolicy.from_pretrained(tmp_path / "p")
+        JOPATLeRobotPolicy.from_pretrained(tmp_path / "p")
 
 
 # lerobot-eval with --env.type=so101 stops at the first episode end: the SO-101 sim reports info["succeed"], LeRobot
@@ -379,10 +379,10 @@ def test_lerobot_record_loop_on_the_sim_robot(trained, tmp_path):
     from lerobot.scripts.lerobot_record import record_loop
 
     from jopat_rl.envs.so101_robot import SimSO101Robot
-    from jopat_rl.lerobot.modeling_jopat import JopatPolicy
+    from jopat_rl.lerobot.modeling_jopat import JOPATLeRobotPolicy
     from jopat_rl.lerobot.so101 import EE_ACTION_NAMES, EEDeltaToJoints
 
-    policy = JopatPolicy.from_pretrained(ckpt)
+    policy = JOPATLeRobotPolicy.from_pretrained(ckpt)
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
     robot = SimSO101Robot(image_size=SIZE)
     robot.connect()

@@ -1,9 +1,9 @@
-"""``JopatConfig``: LeRobot's ``--policy.type=jopat``, a thin shell over the project's :class:`~jopat_rl.JOPATConfig`.
+"""``JOPATLeRobotConfig``: LeRobot's ``--policy.type=jopat``, a thin shell over the project's :class:`~jopat_rl.JOPATConfig`.
 
 LeRobot's CLI (draccus) parses a ``PreTrainedConfig`` subclass; JOPAT's shapes and settings live in
 :class:`jopat_rl.JOPATConfig`. So that there is one source of truth, this config holds no copy of
 those fields: it names a ``JOPATConfig`` preset (``tiny``, ``paper``, ``paper_architecture``) and
-a mapping of field overrides, and :meth:`JopatConfig.jopat_config` builds the ``JOPATConfig`` from
+a mapping of field overrides, and :meth:`JOPATLeRobotConfig.jopat_config` builds the ``JOPATConfig`` from
 them, taking ``action_dim``, ``state_dim`` and ``num_views`` from the LeRobot features (the
 dataset's at training time, the saved ``config.json``'s afterwards). Bad overrides fail here, with
 ``JOPATConfig``'s own messages. What is LeRobot's alone lives here: the feature mapping, the camera
@@ -17,8 +17,8 @@ JOPAT's masks (:mod:`jopat_rl.lerobot.modeling_jopat`).
 Example (``-m`` flags as on the command line, here through draccus directly)::
 
     >>> import draccus
-    >>> from jopat_rl.lerobot.configuration_jopat import JopatConfig
-    >>> cfg = draccus.parse(JopatConfig, args=["--preset=tiny", '--overrides={"depth": 1}', "--device=cpu"])
+    >>> from jopat_rl.lerobot.configuration_jopat import JOPATLeRobotConfig
+    >>> cfg = draccus.parse(JOPATLeRobotConfig, args=["--preset=tiny", '--overrides={"depth": 1}', "--device=cpu"])
     >>> jc = cfg.jopat_config(action_dim=4)
     >>> jc.depth, jc.image_size, jc.action_horizon
     (1, 64, 19)
@@ -43,12 +43,12 @@ PRESETS = ("tiny", "paper", "paper_architecture")
 # Set from the LeRobot features, never by hand: a mismatch would only show as a shape error in the model.
 FROM_FEATURES = ("action_dim", "state_dim", "num_views")
 
-__all__ = ["JopatConfig", "PRESETS"]
+__all__ = ["JOPATLeRobotConfig", "PRESETS"]
 
 
 @PreTrainedConfig.register_subclass("jopat")
 @dataclass
-class JopatConfig(PreTrainedConfig):
+class JOPATLeRobotConfig(PreTrainedConfig):
     """LeRobot policy config of JOPAT.
 
     Args:

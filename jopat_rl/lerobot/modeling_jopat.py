@@ -1,7 +1,7 @@
-"""``JopatPolicy``: JOPAT as a LeRobot ``PreTrainedPolicy``, over the same modules as the TorchRL front door.
+"""``JOPATLeRobotPolicy``: JOPAT as a LeRobot ``PreTrainedPolicy``, over the same modules as the TorchRL front door.
 
 The policy holds one :class:`~jopat_rl.modules.JOPATWorldModel` (``self.model``) built from
-:meth:`JopatConfig.jopat_config`; training runs the project's :class:`~jopat_rl.objectives.JOPATLoss`
+:meth:`JOPATLeRobotConfig.jopat_config`; training runs the project's :class:`~jopat_rl.objectives.JOPATLoss`
 and acting runs ``JOPATWorldModel.predict``, so a LeRobot-trained policy and a TorchRL-trained one
 are the same network with the same state dict (under the ``model.`` prefix here).
 
@@ -29,9 +29,11 @@ encoders' input.
 
 **Acting** (``select_action``): each call pushes the current frames into a two-frame history per
 camera (the first call repeats the frame, as ``CatFrames(padding="same")`` does for the TorchRL
-policy); when the action queue is empty the model samples a ``K``-action chunk and the first
-``executed_prefix`` of it are queued: receding-horizon replanning every ``executed_prefix`` steps,
-as :func:`~jopat_rl.modules.make_jopat_policy` does.
+policy) and runs the TorchRL policy of :func:`~jopat_rl.modules.make_jopat_policy` on this module's
+model: torchrl's ``MultiStepActorWrapper``, the project's one chunk executor, samples a ``K``-action
+chunk at the episode start and every ``executed_prefix`` steps and executes it one action per call. Its
+state (the replanning counter and the cached chunk) is carried from call to call and cleared by
+``reset``.
 
 **Files**: ``save_pretrained`` is LeRobot's (``config.json`` + ``model.safetensors``, no pickle); the
 frozen target encoder, whose weights live in their own folder, is left out, written atomically, and
@@ -53,11 +55,11 @@ from torch import Tensor
 
 from jopat_rl import keys as K
 from jopat_rl.config import JOPATConfig
-from jopat_rl.lerobot.configuration_jopat import JopatConfig
+from jopat_rl.lerobot.configuration_jopat import JOPATLeRobotConfig
 from jopat_rl.modules.world_model import FROZEN_PREFIX, JOPATWorldModel
 from jopat_rl.tracks.grid import query_grid
 
-__all__ = ["JopatPolicy", "lerobot_batch_to_jopat"]
+__all__ = ["JOPATLeRobotPolicy", "lerobot_batch_to_jopat"]
 
 _PREFIX = "model."  # the world model's attribute name: its state-dict keys start with it
 
@@ -89,7 +91,7 @@ def _task_index(batch: dict, task_names, n: int, device) -> Tensor:
     return torch.tensor([list(task_names).index(t) for t in tasks], device=device)
 
 
-def lerobot_batch_to_jopat(batch: dict, config: JopatConfig, tracker, queries: Tensor,
+def lerobot_batch_to_jopat(batch: dict, config: JOPATLeRobotConfig, tracker, queries: Tensor,
                            jopat_cfg: JOPATConfig | None = None) -> TensorDict:
     """A LeRobot training batch (``delta_timestamps`` of ``config``) -> the JOPAT batch that
     :class:`~jopat_rl.objectives.JOPATLoss` reads (see the module docstring). ``jopat_cfg`` is
@@ -151,21 +153,21 @@ def lerobot_batch_to_jopat(batch: dict, config: JopatConfig, tracker, queries: T
     return TensorDict({k: v.to(device) for k, v in td.items()}, batch_size=[b])
 
 
-class JopatPolicy(PreTrainedPolicy):
+class JOPATLeRobotPolicy(PreTrainedPolicy):
     """JOPAT world-action model behind LeRobot's policy interface (see the module docstring).
 
     Args:
-        config: the :class:`JopatConfig` (its ``input_features`` / ``output_features`` set, as
+        config: the :class:`JOPATLeRobotConfig` (its ``input_features`` / ``output_features`` set, as
             ``lerobot.policies.factory.make_policy`` does).
         dataset_stats: LeRobot dataset statistics; ``action`` (and, with ``use_state``,
             ``observation.state``) ``min`` / ``max`` set the world model's normalisers. ``None`` when
             the weights (which hold them) are loaded afterwards.
     """
 
-    config_class = JopatConfig
+    config_class = JOPATLeRobotConfig
     name = "jopat"
 
-    def __init__(self, config: JopatConfig, dataset_stats: dict | None = None, **kwargs):
+    def __init__(self, config: JOPATLeRobotConfig, dataset_stats: dict | None = None, **kwargs):
         super().__init__(config)
         config.validate_features()
         self.jopat_cfg = config.jopat_config()
@@ -212,9 +214,9 @@ class JopatPolicy(PreTrainedPolicy):
 
     # --- acting ----------------------------------------------------------------------------------
     def reset(self) -> None:
-        """Clear the frame history and the queued actions (LeRobot calls this at every episode start)."""
+        """Clear the frame history and the planned chunk (LeRobot calls this at every episode start)."""
         self._frames = {k: deque(maxlen=self.jopat_cfg.obs_history) for k in self.config.cameras}
-        self._actions: deque[Tensor] = deque()
+        self._carry: TensorDict | None = None  # the chunk executor's state: its counter and the cached chunk
         self.replans = 0  # how many chunks were sampled since the last reset
 
     def _history(self, batch: dict, push: bool) -> Tensor:
@@ -236,30 +238,44 @@ class JopatPolicy(PreTrainedPolicy):
             views.append(torch.stack(kept[-cfg.obs_history:], 1))
         return torch.stack(views, 2) if cfg.num_views > 1 else views[0]
 
-    @torch.no_grad()
-    def _chunk(self, batch: dict, history: Tensor) -> Tensor:
+    def _observation(self, batch: dict, history: Tensor) -> TensorDict:
+        """The TorchRL policy's input: ``pixels_history`` (+ ``state``, ``task_index``) of this step."""
         cfg = self.jopat_cfg
-        state = batch[OBS_STATE].float() if cfg.state_dim > 0 else None
-        if state is not None and state.ndim == 3:
-            state = state[:, -1]
-        task = _task_index(batch, cfg.task_names, history.shape[0], history.device) \
-            if cfg.task_conditioning != "none" else None
-        self.replans += 1
-        return self.model.predict(history, state, task)["action"]
+        obs = {K.PIXELS_HISTORY: history}
+        if cfg.state_dim > 0:
+            state = batch[OBS_STATE].float()
+            obs[K.STATE] = state[:, -1] if state.ndim == 3 else state
+        if cfg.task_conditioning != "none":
+            obs[K.TASK_INDEX] = _task_index(batch, cfg.task_names, history.shape[0], history.device)
+        return TensorDict(obs, batch_size=[history.shape[0]])
 
+    @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """The sampled chunk ``[B, K, A]`` (raw action units) for the current observation; the
         frame history is read, not advanced."""
-        return self._chunk(batch, self._history(batch, push=False))
+        from jopat_rl.modules.policy import JOPATActor
+
+        td = self._observation(batch, self._history(batch, push=False))
+        self.replans += 1
+        return JOPATActor(self.model)(td).get(K.ACTION_CHUNK)
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """The next action ``[B, A]``: from the queue, or from a new chunk every ``executed_prefix`` steps."""
+        """The next action ``[B, A]``: from the planned chunk, or from a new chunk every ``executed_prefix``
+        steps, through the TorchRL policy's receding-horizon wrapper (:func:`~jopat_rl.modules.make_jopat_policy`,
+        torchrl's ``MultiStepActorWrapper``) on this module's model; its state is carried from call to call."""
+        from jopat_rl.modules.policy import make_jopat_policy
+
+        policy = make_jopat_policy(self.model)  # a light shell over self.model: not a registered submodule
         history = self._history(batch, push=True)
-        if not self._actions:
-            chunk = self._chunk(batch, history)
-            self._actions.extend(chunk[:, : self.jopat_cfg.executed_prefix].transpose(0, 1))
-        return self._actions.popleft()
+        td = self._observation(batch, history)
+        td.set(policy.init_key, torch.full((td.shape[0], 1), self._carry is None, device=history.device))
+        if self._carry is not None:
+            td.update(self._carry)
+        td = policy(td)
+        self.replans += int(policy.actor.last_output is not None)
+        self._carry = td.select(policy.counter_key, *policy.chunk_keys)
+        return td.get(policy.action_keys[0])
 
     # --- files -----------------------------------------------------------------------------------
     def _save_pretrained(self, save_directory: Path) -> None:
@@ -273,7 +289,7 @@ class JopatPolicy(PreTrainedPolicy):
             f.write(save(state, metadata={"format": "pt"}))
 
     @classmethod
-    def _load_as_safetensor(cls, model: JopatPolicy, model_file: str, map_location: str, strict: bool) -> JopatPolicy:
+    def _load_as_safetensor(cls, model: JOPATLeRobotPolicy, model_file: str, map_location: str, strict: bool) -> JOPATLeRobotPolicy:
         from safetensors.torch import load_file
 
         from jopat_rl.checkpoint_io import load_state_strictly

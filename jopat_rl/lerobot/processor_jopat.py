@@ -5,7 +5,7 @@ normalises actions and states with the min/max statistics in its world model's b
 ``model.safetensors``), and its encoders take uint8 frames, which the policy makes from LeRobot's
 float ``[0, 1]`` images. So the pre-processor renames, adds the batch dim and moves to the device;
 the post-processor moves the actions to the CPU. ``NormalizerProcessorStep`` /
-``UnnormalizerProcessorStep`` are kept with the IDENTITY mapping of :class:`JopatConfig`, so a
+``UnnormalizerProcessorStep`` are kept with the IDENTITY mapping of :class:`JOPATLeRobotConfig`, so a
 user who switches a feature to MIN_MAX in the config gets LeRobot's normalisation with the
 dataset statistics saved next to the policy.
 """
@@ -26,16 +26,16 @@ from lerobot.processor import (
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
 
-from jopat_rl.lerobot.configuration_jopat import JopatConfig
+from jopat_rl.lerobot.configuration_jopat import JOPATLeRobotConfig
 
 __all__ = ["make_jopat_pre_post_processors"]
 
 
 def make_jopat_pre_post_processors(
-    config: JopatConfig,
+    config: JOPATLeRobotConfig,
     dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
 ) -> tuple[PolicyProcessorPipeline[dict[str, Any], dict[str, Any]], PolicyProcessorPipeline[PolicyAction, PolicyAction]]:
-    """The pre- and post-processor of a :class:`JopatConfig` policy (see the module docstring)."""
+    """The pre- and post-processor of a :class:`JOPATLeRobotConfig` policy (see the module docstring)."""
     input_steps = [
         RenameObservationsProcessorStep(rename_map={}),
         AddBatchDimensionProcessorStep(),
