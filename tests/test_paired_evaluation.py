@@ -4,6 +4,8 @@
   gives when rolled out alone: the scripted expert is deterministic, so success and length match.
 * :func:`bootstrap_mean` with one seed and one task is a binomial proportion: its interval agrees
   with the Wilson interval; a paired difference of an arm with itself is exactly zero.
+* Two arms evaluated by :func:`evaluate` on the same specs pair through :func:`success_array`: the
+  array holds each report's per-episode flags in spec order, and mismatched reports are refused.
 * The task index reaches the policy: windows carry it, and the eval env writes it.
 """
 
@@ -18,6 +20,7 @@ from jopat_rl.evaluation import (
     first_episodes,
     minimum_detectable_difference,
     paired_difference,
+    success_array,
     wilson_interval,
 )
 
@@ -79,6 +82,28 @@ def test_paired_difference_of_an_arm_with_itself_is_zero_and_detectable_differen
         paired_difference(a, b[:2])
     with pytest.raises(ValueError, match=r"\[seeds, tasks, episodes\]"):
         bootstrap_mean(a[0])
+
+
+def test_two_arms_of_the_evaluator_pair_through_success_array(one_thread):
+    from jopat_rl.envs.metaworld import make_metaworld_env
+    from jopat_rl.evaluation import EvalReport, TaskResult, episode_specs, evaluate
+    from jopat_rl.experts import make_metaworld_expert
+
+    specs = episode_specs(["reach-v3"], seeds=[0], episodes=3, max_steps=100)
+    expert = evaluate({"reach-v3": make_metaworld_expert("reach-v3")}, partial(make_metaworld_env, pixels=False),
+                      specs, progress=False, preload=["jopat_rl.envs.metaworld"])
+    assert expert["reach-v3"].success_flags == [True, True, True]
+    worse = EvalReport({"reach-v3": TaskResult.from_episodes("reach-v3", [True, False, False], [50, 100, 100])})
+    a, b = success_array([expert, expert]), success_array([worse, worse])
+    assert a.shape == b.shape == (2, 1, 3) and a.dtype == torch.bool
+    assert b[0, 0].tolist() == [True, False, False]  # the episodes in spec order
+    d = paired_difference(a, b, resamples=500)
+    assert d["difference"] == pytest.approx(2 / 3)
+    short = EvalReport({"reach-v3": TaskResult.from_episodes("reach-v3", [True], [50])})
+    with pytest.raises(ValueError, match="same number of episodes"):
+        success_array([expert, short])
+    with pytest.raises(KeyError, match="no result for tasks"):
+        success_array([expert], tasks=["push-v3"])
 
 
 def test_windows_and_eval_env_carry_the_task_index():

@@ -12,8 +12,8 @@
 * :mod:`.results`  :class:`TaskResult`, :class:`EvalReport`, :func:`wilson_interval`;
 * :mod:`.tables`   :func:`suite_table` (the paper's Table 1);
 * :mod:`.paired`   :func:`first_episodes`, one episode per env seed, so policies pair episode by episode;
-* :mod:`.statistics` hierarchical bootstrap over training seeds and episodes, paired differences,
-  the smallest detectable difference;
+* :mod:`.statistics` hierarchical bootstrap over training seeds and episodes, paired differences of two
+  arms' results (:func:`success_array`), the smallest detectable difference;
 * :mod:`.track_quality` :func:`sampled_track_metrics`, the world model's sampled tracks scored
   against ground truth on held-out windows (pixel error, TAP-Vid δ_avg / OA / AJ, no-motion reference).
 
@@ -33,7 +33,12 @@ from jopat_rl.evaluation.episodes import (
 from jopat_rl.evaluation.evaluator import evaluate, report_from_records
 from jopat_rl.evaluation.paired import EpisodeOutcome, first_episodes
 from jopat_rl.evaluation.results import EvalReport, TaskResult, wilson_interval
-from jopat_rl.evaluation.statistics import bootstrap_mean, minimum_detectable_difference, paired_difference
+from jopat_rl.evaluation.statistics import (
+    bootstrap_mean,
+    minimum_detectable_difference,
+    paired_difference,
+    success_array,
+)
 from jopat_rl.evaluation.tables import TABLE1_COLUMNS, suite_table
 from jopat_rl.evaluation.track_quality import (
     format_track_metrics,
@@ -46,5 +51,5 @@ __all__ = ["evaluate", "episode_stats", "EpisodeSpec", "episode_specs", "libero_
            "libero_init_state", "report_from_records",
            "EpisodeLog", "EvalReport", "TaskResult", "wilson_interval", "TABLE1_COLUMNS",
            "suite_table", "first_episodes", "EpisodeOutcome", "bootstrap_mean", "paired_difference",
-           "minimum_detectable_difference", "sampled_track_metrics", "score_tracks", "no_motion_tracks",
+           "minimum_detectable_difference", "success_array", "sampled_track_metrics", "score_tracks", "no_motion_tracks",
            "format_track_metrics"]

@@ -1,8 +1,12 @@
 """Success rates over training seeds and episodes: hierarchical bootstrap, paired differences, power.
 
 A benchmark cell holds ``success[seed, task, episode]`` (bool) for one arm: every training seed is
-evaluated on the same tasks and the same episode seeds (:func:`~jopat_rl.evaluation.paired.first_episodes`),
-so two arms' arrays pair element by element.
+evaluated on the same tasks and the same episode seeds (:func:`~jopat_rl.evaluation.paired.first_episodes`,
+or :func:`~jopat_rl.evaluation.evaluate` on the same specs), so two arms' arrays pair element by element.
+
+* :func:`success_array` stacks the reports of one arm (one :class:`~jopat_rl.evaluation.results.EvalReport`
+  per training seed) into that array, so a paired comparison is a function of two arms' evaluator results:
+  ``paired_difference(success_array(reports_a), success_array(reports_b))``.
 
 * :func:`bootstrap_mean` resamples training seeds, then episodes within each (seed, task), and
   returns the mean success with its percentile interval: both sources of variance are in it.
@@ -30,7 +34,35 @@ import math
 
 import torch
 
-__all__ = ["bootstrap_mean", "paired_difference", "minimum_detectable_difference", "bootstrap_indices"]
+__all__ = ["bootstrap_mean", "paired_difference", "minimum_detectable_difference", "bootstrap_indices",
+           "success_array"]
+
+
+def success_array(reports, tasks=None) -> torch.Tensor:
+    """``success [seeds, tasks, episodes]`` (bool) of one arm: ``reports`` holds one
+    :class:`~jopat_rl.evaluation.results.EvalReport` per training seed, each over the same episodes of
+    ``tasks`` (default: the first report's tasks), in their order.
+
+    Example:
+        >>> from jopat_rl.evaluation.results import EvalReport, TaskResult
+        >>> r = EvalReport({"reach-v3": TaskResult.from_episodes("reach-v3", [True, False], [40, 150])})
+        >>> success_array([r, r]).shape
+        torch.Size([2, 1, 2])
+    """
+    reports = list(reports)
+    if not reports:
+        raise ValueError("success_array: no reports")
+    tasks = list(tasks) if tasks is not None else [r.task for r in reports[0]]
+    rows = []
+    for i, report in enumerate(reports):
+        missing = [t for t in tasks if t not in report.results]
+        if missing:
+            raise KeyError(f"report {i}: no result for tasks {missing}; it has {list(report.results)}")
+        rows.append([report[t].success_flags for t in tasks])
+    counts = {(i, t): len(f) for i, row in enumerate(rows) for t, f in zip(tasks, row)}
+    if len(set(counts.values())) != 1:
+        raise ValueError(f"success_array: every (report, task) needs the same number of episodes, got {counts}")
+    return torch.tensor(rows, dtype=torch.bool)
 
 
 def _check(success: torch.Tensor, name: str = "success") -> torch.Tensor:
