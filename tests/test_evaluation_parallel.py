@@ -166,6 +166,12 @@ def test_bad_specs_and_a_failing_factory_are_named(tmp_path):
     with pytest.raises(RuntimeError, match="env_factory failed for task 'no-such-task-v3'"):
         evaluate({"no-such-task-v3": make_metaworld_expert("reach-v3")}, STATE_ONLY,
                  [EpisodeSpec("no-such-task-v3", 0, 0, 10)], **FAST)
+    with pytest.raises(TypeError, match=r"options \['episodes'\] do not apply .* leave specs out"):
+        evaluate(_experts(), STATE_ONLY, [spec], episodes=3, **FAST)
+    with pytest.raises(TypeError, match=r"options \['results_path'\] do not apply without specs"):
+        evaluate(_experts(), STATE_ONLY, episodes=1, results_path=tmp_path / "e.jsonl")
+    with pytest.raises(ValueError, match="num_workers=2: the collector protocol"):
+        evaluate(_experts(), STATE_ONLY, episodes=1, num_workers=2)
 
 
 @pytest.mark.slow

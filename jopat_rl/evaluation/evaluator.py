@@ -42,10 +42,12 @@ Example (state-only Meta-World with the scripted expert, 2 workers; about 10 s):
 
 from __future__ import annotations
 
+import inspect
 import multiprocessing as mp
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
+from jopat_rl.evaluation.collector import collect_report
 from jopat_rl.evaluation.episode_log import EpisodeLog
 from jopat_rl.evaluation.episodes import EpisodeSpec, seed_episode
 from jopat_rl.evaluation.policy_runner import PolicyRunner
@@ -87,9 +89,14 @@ def evaluate(policy, env_factory: Callable, specs: Sequence[EpisodeSpec] | None 
         :class:`EvalReport` over all of ``specs`` (faults count as failed episodes and are listed in
         ``TaskResult.faults``; ``report.table()`` shows them in their own column).
     """
+    run = collect_report if specs is None else _evaluate_specs
+    unknown = sorted(set(options) - set(inspect.signature(run).parameters))
+    if unknown:
+        raise TypeError(f"evaluate: options {unknown} do not apply "
+                        + ("without specs (the in-process collector protocol)" if specs is None else
+                           "to a run of specs on worker processes (episodes/seeds/tasks/num_envs/video_dir are "
+                           "the collector protocol's: leave specs out)"))
     if specs is None:
-        from jopat_rl.evaluation.collector import collect_report
-
         if num_workers != 1:
             raise ValueError(f"num_workers={num_workers}: the collector protocol (no specs) runs in this process; "
                              f"give specs (episode_specs(...)) to run on worker processes")
