@@ -234,7 +234,7 @@ class JOPATWorldModel(nn.Module):
         ``fast=True``: the optimised sampling path (see :meth:`sample`); the encoder runs once either way.
         ``precision``: ``"fp32"`` (default) or ``"bf16"`` autocast of the encoder and the network.
         ``noise``: the DDIM start per modality (:meth:`sample_shapes`) instead of drawing it from ``generator``,
-        so each row can have its own noise stream (``jopat_rl.evaluation.parallel``: per-episode noise).
+        so each row can have its own noise stream (``jopat_rl.evaluation.policy_runner``: per-episode noise).
         """
         if fixed_action is not None:  # forward dynamics: NaN actions would give NaN tracks silently
             cfg = self.cfg

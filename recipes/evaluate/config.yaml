@@ -23,7 +23,7 @@ eval:
   seeds: [100, 101]
   episodes: 10                # per seed (libero: per task, walking the 50 init states)
   num_envs: 1                 # in-process envs of the video path (eval.video=true)
-  num_workers: 1              # simulator worker processes (jopat_rl.evaluation.parallel); one core each
+  num_workers: 1              # simulator worker processes (jopat_rl.evaluation.workers); one core each
   baselines: true             # metaworld: the scripted expert on the first baseline_episodes of the same episodes (paired), random on the same seeds
   baseline_episodes: 10
   video: false
