@@ -46,12 +46,14 @@ def _factory(model, **kwargs):
     return partial(make_metaworld_env, image_size=model.cfg.image_size, config=model.cfg, **kwargs)
 
 
-@pytest.mark.parametrize("workers,batched", [(1, False), (2, True)])
-def test_worker_episodes_are_the_references(model, one_thread, tmp_path, workers, batched):
+@pytest.mark.parametrize("workers,batched,bare", [(1, False, False), (2, True, False), (2, True, True)])
+def test_worker_episodes_are_the_references(model, one_thread, tmp_path, workers, batched, bare):
+    """``bare``: the model itself as the policy; the worker path's noise is per episode, whatever the policy's
+    own generator."""
     # unequal step limits: one worker starts its next episode while the other is mid-chunk
     specs = [EpisodeSpec("reach-v3", 0, 0, 12), EpisodeSpec("reach-v3", 0, 1, 5), EpisodeSpec("reach-v3", 0, 2, 10)]
     log = tmp_path / "episodes.jsonl"
-    evaluate(make_jopat_policy(model, seed=0), _factory(model), specs, num_workers=workers, batched=batched,
+    evaluate(model if bare else make_jopat_policy(model, seed=0), _factory(model), specs, num_workers=workers, batched=batched,
              results_path=log, progress=False, preload=["jopat_rl.envs.metaworld"])
     recs = sorted((json.loads(line) for line in log.read_text().splitlines()), key=lambda r: r["key"])
     assert [[r["key"], r["success"], r["length"], repr(r["reward"])] for r in recs] == WORKER_EPISODES

@@ -54,6 +54,8 @@ from jopat_rl.evaluation.policy_runner import PolicyRunner
 from jopat_rl.evaluation.results import EvalReport, TaskResult
 from jopat_rl.evaluation.scheduler import EpisodeQueue, Slot, run_episodes
 from jopat_rl.evaluation.workers import Worker
+from jopat_rl.modules.policy import make_jopat_policy
+from jopat_rl.modules.world_model import JOPATWorldModel
 
 __all__ = ["evaluate", "report_from_records"]
 
@@ -63,8 +65,9 @@ def evaluate(policy, env_factory: Callable, specs: Sequence[EpisodeSpec] | None 
     """Evaluate ``policy`` on the episodes ``specs`` over ``num_workers`` simulator processes (module doc).
 
     Args:
-        policy: a TensorDict policy (``make_jopat_policy(...)``, a ``JOPATActor``, a scripted expert) or a
-            mapping ``task -> policy``; it runs in this process, on its own device.
+        policy: a TensorDict policy (``make_jopat_policy(...)``, a ``JOPATActor``, a scripted expert), a
+            mapping ``task -> policy``, or a ``JOPATWorldModel`` (run as ``make_jopat_policy(model)``); it runs in
+            this process, on its own device.
         env_factory: picklable ``env_factory(task=..., seed=...)`` (``task`` left out for ``task=None`` specs)
             returning an unbatched ``EnvBase`` with ``("next", "success")`` and the policy's input keys; it is
             called in the worker processes.
@@ -89,6 +92,8 @@ def evaluate(policy, env_factory: Callable, specs: Sequence[EpisodeSpec] | None 
         :class:`EvalReport` over all of ``specs`` (faults count as failed episodes and are listed in
         ``TaskResult.faults``; ``report.table()`` shows them in their own column).
     """
+    if isinstance(policy, JOPATWorldModel):
+        policy = make_jopat_policy(policy)
     run = collect_report if specs is None else _evaluate_specs
     unknown = sorted(set(options) - set(inspect.signature(run).parameters))
     if unknown:
