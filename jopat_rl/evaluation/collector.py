@@ -15,12 +15,12 @@ wrapper and the report types.
 Example (state-only Meta-World with the scripted expert, about 2 s):
     >>> import os; os.environ.setdefault("MUJOCO_GL", "egl")
     'egl'
-    >>> from functools import partial
     >>> from jopat_rl.envs.metaworld import make_metaworld_env
     >>> from jopat_rl.evaluation import evaluate
     >>> from jopat_rl.experts import make_metaworld_expert
-    >>> report = evaluate({"reach-v3": make_metaworld_expert("reach-v3")},
-    ...                   partial(make_metaworld_env, pixels=False), episodes=3, seeds=[0])
+    >>> def state_only(task, seed):
+    ...     return make_metaworld_env(task, seed, pixels=False)
+    >>> report = evaluate({"reach-v3": make_metaworld_expert("reach-v3")}, state_only, episodes=3, seeds=[0])
     >>> report["reach-v3"].successes
     3
     >>> print(report.table())  # doctest: +SKIP
