@@ -3,10 +3,11 @@
     python -m recipes.evaluate.main checkpoint=runs/quickstart/finetune/model_ema.pt eval.num_workers=2
     python -m recipes.evaluate.main --config-name=libero checkpoint=... eval.num_workers=15
 
-The episodes run through the parallel evaluator (:func:`jopat_rl.evaluation.parallel.evaluate_parallel`):
+The episodes run through the evaluator's worker processes (:func:`jopat_rl.evaluation.evaluate` with specs):
 ``eval.num_workers`` simulator processes, one batched policy call per step, every finished episode appended
 to ``run_dir/episodes.jsonl`` (a rerun of the same command resumes; a crashed simulator is a recorded
-fault). ``eval.video=true`` takes the in-process collector path (:func:`jopat_rl.evaluation.evaluate`), which
+fault). ``eval.video=true`` takes the in-process collector path (:func:`jopat_rl.evaluation.evaluate` without
+specs), which
 can attach a video recorder to its envs.
 """
 
@@ -19,7 +20,7 @@ def run(cfg) -> dict:
     from omegaconf import OmegaConf
 
     from jopat_rl.atomic import atomic_write_text
-    from jopat_rl.evaluation.parallel import episode_specs
+    from jopat_rl.evaluation import episode_specs
     from recipes.common import builders, stages
     from recipes.common.report import success_table, write_json
     from recipes.common.run_dir import make_run_dir

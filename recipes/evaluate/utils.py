@@ -78,7 +78,7 @@ def check_action_dim(factory, model, checkpoint):
 
 
 # The factories are small picklable classes, not closures: the parallel evaluator builds the envs in its
-# worker processes (jopat_rl.evaluation.parallel), which receive the factory by pickling.
+# worker processes (jopat_rl.evaluation.workers), which receive the factory by pickling.
 @dataclass
 class CheckedFactory:
     """``factory(**kwargs)``, refusing an env whose action size is not the checkpoint's ``action_dim``."""
@@ -124,7 +124,7 @@ class LiberoFactory:
     (``max_steps=None``) and 10 settle steps; one multi-task model for every task of the suites: a
     task-conditioned model gets this task's ``task_index`` from the env (its instruction's index in
     ``model_cfg.task_names``). The init state walks the 50 fixed ones (``"cycle"``); the parallel evaluator
-    fixes it per episode (:func:`jopat_rl.evaluation.parallel.libero_init_state`)."""
+    fixes it per episode (:func:`jopat_rl.evaluation.libero_init_state`)."""
 
     model_cfg: object
     max_steps: int | None = None
@@ -170,10 +170,10 @@ def _env_factory(cfg, model):
 
 
 def episodes(cfg, task_list):
-    """The evaluation's :class:`~jopat_rl.evaluation.parallel.EpisodeSpec` list: LIBERO's protocol (each task's
+    """The evaluation's :class:`~jopat_rl.evaluation.EpisodeSpec` list: LIBERO's protocol (each task's
     first ``eval.episodes`` fixed init states, the first ``eval.seeds``, the suite step limits), else
     ``eval.episodes`` per task and seed at ``env.max_steps``."""
-    from jopat_rl.evaluation.parallel import episode_specs, libero_episode_specs
+    from jopat_rl.evaluation import episode_specs, libero_episode_specs
 
     if cfg.env.kind == "libero":
         return libero_episode_specs(task_list, init_states=int(cfg.eval.episodes), seed=int(cfg.eval.seeds[0]),
@@ -211,14 +211,13 @@ def evaluate_policy(cfg, policy, factory, task_list: list[str], model, run_dir):
     """The :class:`~jopat_rl.evaluation.EvalReport` of ``policy`` on ``task_list``: the parallel evaluator
     (``eval.num_workers`` simulator processes, every episode appended to ``run_dir/episodes.jsonl``, resumed on
     a rerun), or with ``eval.video`` the in-process collector path, which records videos of its envs."""
-    from jopat_rl.evaluation import evaluate
-    from jopat_rl.evaluation.parallel import evaluate_parallel, libero_init_state, seed_episode
+    from jopat_rl.evaluation import evaluate, libero_init_state, seed_episode
 
     if cfg.eval.video:
         max_steps = cfg.env.get("max_steps") or 200
         return evaluate(policy, factory, episodes=cfg.eval.episodes, seeds=list(cfg.eval.seeds), tasks=task_list,
                         num_envs=cfg.eval.num_envs, parallel=False, progress=True,
                         frames_per_batch=int(max_steps), video_dir=run_dir / "videos")
-    return evaluate_parallel(policy, episodes(cfg, task_list), factory, num_workers=int(cfg.eval.num_workers),
-                             begin_episode=libero_init_state if cfg.env.kind == "libero" else seed_episode,
-                             results_path=run_dir / "episodes.jsonl", run_id=run_identity(cfg, model), progress=True)
+    return evaluate(policy, factory, episodes(cfg, task_list), num_workers=int(cfg.eval.num_workers),
+                    begin_episode=libero_init_state if cfg.env.kind == "libero" else seed_episode,
+                    results_path=run_dir / "episodes.jsonl", run_id=run_identity(cfg, model), progress=True)
