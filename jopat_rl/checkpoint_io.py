@@ -29,17 +29,11 @@ import zipfile
 import torch
 from torch import nn
 
-from jopat_rl.config import REMOVED_FIELDS
-
 # Fields that do not change the weights' meaning: loss weights, sampling and file-location settings.
-# REMOVED_FIELDS (optimisation settings older checkpoints still carry in their config) are ignored
-# as well: they never changed the weights, and JOPATConfig.from_dict drops them.
-NON_ARCHITECTURAL_FIELDS = frozenset(
-    {
-        "lambda_action", "lambda_latent", "lambda_track", "lambda_visibility", "num_inference_steps",
-        "executed_prefix", "clip_action", "clip_track", "dropout", "encoder_weights", "latent_encoder_path", "text_encoder_path",
-    }
-) | REMOVED_FIELDS  # fmt: skip
+NON_ARCHITECTURAL_FIELDS = frozenset({
+    "lambda_action", "lambda_latent", "lambda_track", "lambda_visibility", "num_inference_steps",
+    "executed_prefix", "clip_action", "clip_track", "dropout", "encoder_weights", "latent_encoder_path", "text_encoder_path",
+})  # fmt: skip
 
 
 def _field_defaults() -> dict:

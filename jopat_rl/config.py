@@ -36,20 +36,21 @@ from dataclasses import dataclass
 PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")  # diffusers' names
 DIFFUSED = ("action", "latent", "track")
 TRACK_COORDINATES = ("absolute", "displacement")
-VARIANTS = ("joint", "latent_only", "track_only", "no_visibility", "action_only")
+# The named presets of the model's parts: variant name -> the modalities it diffuses ("action",
+# "latent", "track") and the outputs it predicts ("visibility", read from the track tokens). The
+# parts themselves are built by jopat_rl.modules.parts.default_parts, in this order.
+VARIANT_PARTS = {
+    "joint": ("action", "latent", "track", "visibility"),
+    "latent_only": ("action", "latent"),
+    "track_only": ("action", "track", "visibility"),
+    "no_visibility": ("action", "latent", "track"),
+    "action_only": ("action",),
+    "track_no_visibility": ("action", "track"),
+}
+VARIANTS = tuple(VARIANT_PARTS)
 TASK_CONDITIONING = ("none", "embedding", "text")
 LATENT_ENCODERS = ("pooled_pixels", "sdxl_vae")
 ENCODER_BACKBONES = ("resnet18", "cnn")
-
-# Optimisation settings that JOPATConfig held before they moved to TrainConfig (its presets
-# paper_pretrain / paper_finetune hold the paper's values). Checkpoints written before the move
-# still carry them: from_dict drops them and checkpoint_io ignores them when comparing configs,
-# because they never affected the weights. Any other unknown field is still an error.
-REMOVED_FIELDS = frozenset({
-    "learning_rate", "weight_decay", "adam_betas", "batch_size_pretrain", "batch_size_finetune",
-    "lr_schedule_pretrain", "lr_schedule_finetune", "warmup_steps",
-})
-
 
 # The smallest valid value of each integer field that has one (the others are checked against
 # each other in JOPATConfig._problems).
@@ -179,9 +180,9 @@ class JOPATConfig:
             hidden_dim=128,
             num_heads=4,
             num_registers=4,
-            # Tracks as displacements from their query points, predicted as x0 ("sample"): the
-            # paper's epsilon prediction of absolute coordinates samples tracks 280x worse than
-            # holding the points still (docs/results.md, "Why sampled tracks were poor").
+            # Tracks as displacements from their query points, predicted as x0 ("sample"): at this
+            # scale the paper's epsilon prediction of absolute coordinates samples tracks worse than
+            # holding the points still (docs/results.md).
             prediction_type={"track": "sample"},
             track_coordinates="displacement",
             clip_track=8.0,
@@ -196,22 +197,9 @@ class JOPATConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict, legacy: bool = False) -> JOPATConfig:
-        """A config from ``to_dict()`` output (e.g. a checkpoint's ``config``).
-
-        Fields in :data:`REMOVED_FIELDS` are optimisation settings that older versions stored in
-        the model config. With ``legacy=True`` (the checkpoint loaders) they are dropped: they
-        never changed the weights. Otherwise they are refused with a pointer to
-        :class:`~jopat_rl.training.TrainConfig`, where they live now, so that a user's
-        ``learning_rate=-1`` is not silently ignored. Any other unknown field is refused.
-        """
+    def from_dict(cls, d: dict) -> JOPATConfig:
+        """A config from ``to_dict()`` output (e.g. a checkpoint's ``config``); an unknown field is refused."""
         names = {f.name for f in dataclasses.fields(cls)}
-        removed = sorted(set(d) & REMOVED_FIELDS)
-        if removed and not legacy:
-            raise ValueError(f"JOPATConfig fields {removed} are optimisation settings: set them in "
-                             f"TrainConfig (the recipes' pretrain / finetune sections: lr, weight_decay, betas, "
-                             f"batch_size, schedule, warmup_steps), not in the model config")
-        d = {k: v for k, v in d.items() if k not in REMOVED_FIELDS}
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"JOPATConfig got unknown fields {sorted(unknown)}")
@@ -220,16 +208,21 @@ class JOPATConfig:
 
     # --- derived ---------------------------------------------------------------------------
     @property
+    def parts(self) -> tuple[str, ...]:
+        """The names of the variant's parts (:data:`VARIANT_PARTS`), in model order."""
+        return VARIANT_PARTS.get(self.variant, ())
+
+    @property
     def has_latent(self) -> bool:
-        return self.variant in ("joint", "latent_only", "no_visibility")
+        return "latent" in self.parts
 
     @property
     def has_track(self) -> bool:
-        return self.variant in ("joint", "track_only", "no_visibility")
+        return "track" in self.parts
 
     @property
     def has_visibility(self) -> bool:
-        return self.variant in ("joint", "track_only")
+        return "visibility" in self.parts
 
     @property
     def latent_size(self) -> int:
@@ -328,6 +321,12 @@ class JOPATConfig:
         if basic:
             yield from basic
             return
+        yield from self._choice_problems()
+        yield from self._setting_problems()
+        yield from self._patch_problems()
+
+    def _choice_problems(self):
+        """Named choices and the files they need."""
         if self.variant not in VARIANTS:
             yield f"variant={self.variant!r} is not one of {VARIANTS}"
         if self.task_conditioning not in TASK_CONDITIONING:
@@ -347,6 +346,9 @@ class JOPATConfig:
         if self.beta_schedule != "squaredcos_cap_v2":
             yield f"beta_schedule={self.beta_schedule!r}: only 'squaredcos_cap_v2' is implemented"
         yield from self._prediction_type_problems()
+
+    def _setting_problems(self):
+        """Settings checked against each other (single-field ranges: :meth:`_type_and_range_problems`)."""
         if self.track_coordinates not in TRACK_COORDINATES:
             yield f"track_coordinates={self.track_coordinates!r} is not one of {TRACK_COORDINATES}"
         elif self.track_coordinates == "displacement" and self.track_grid[0] != self.track_grid[1]:
@@ -358,12 +360,8 @@ class JOPATConfig:
             v = getattr(self, name)
             if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0):
                 yield f"{name}={v!r} must be a positive number or None"
-        if self.obs_history < 1:
-            yield f"obs_history={self.obs_history} must be at least 1"
         if isinstance(self.num_views, int) and self.num_views < 1:
             yield f"num_views={self.num_views} must be at least 1 (the number of cameras the encoder sees)"
-        if isinstance(self.state_dim, int) and self.state_dim < 0:
-            yield f"state_dim={self.state_dim} must be >= 0 (0: no proprioceptive input)"
         if self.hidden_dim % self.num_heads:
             yield f"hidden_dim={self.hidden_dim} is not divisible by num_heads={self.num_heads}"
         elif (self.hidden_dim // self.num_heads) % 2:
@@ -380,6 +378,12 @@ class JOPATConfig:
                 f"image_size={self.image_size} is not divisible by the latent downsampling "
                 f"{self.latent_downsample} (SDXL VAE: 224 -> 28)"
             )
+        for name in ("lambda_action", "lambda_latent", "lambda_track", "lambda_visibility"):
+            if getattr(self, name) < 0:
+                yield f"{name}={getattr(self, name)} must be >= 0"
+
+    def _patch_problems(self):
+        """The latent and track windows must tile into whole patches."""
         if self.has_latent:
             lt, lh, lw = self.latent_patch
             s = self.latent_size
@@ -392,9 +396,7 @@ class JOPATConfig:
             gh, gw = self.track_grid
             if gh % ph or gw % pw:
                 yield f"track_grid={self.track_grid} is not divisible by the track patch grid size ({ph}, {pw})"
-            if self.track_time_padding < 0:
-                yield f"track_time_padding={self.track_time_padding} must be >= 0"
-            elif self.padded_track_horizon % pt:
+            if self.padded_track_horizon % pt:
                 need = math.ceil(self.track_horizon / pt) * pt - self.track_horizon
                 yield (
                     f"track_horizon={self.track_horizon} + track_time_padding={self.track_time_padding} = "
@@ -403,9 +405,6 @@ class JOPATConfig:
                 )
             elif self.track_time_padding >= pt:
                 yield f"track_time_padding={self.track_time_padding} must be smaller than the time patch {pt}"
-        for name in ("lambda_action", "lambda_latent", "lambda_track", "lambda_visibility"):
-            if getattr(self, name) < 0:
-                yield f"{name}={getattr(self, name)} must be >= 0"
 
 
-__all__ = ["JOPATConfig", "VARIANTS", "REMOVED_FIELDS", "PREDICTION_TYPES", "TRACK_COORDINATES"]
+__all__ = ["JOPATConfig", "VARIANTS", "VARIANT_PARTS", "PREDICTION_TYPES", "TRACK_COORDINATES"]

@@ -8,8 +8,10 @@ from jopat_rl.modules.latent_encoder import (
     PooledPixelLatentEncoder,
     SDXLVAELatentEncoder,
 )
+from jopat_rl.modules.modality import ModalityPart
 from jopat_rl.modules.normalizer import Normalizer
 from jopat_rl.modules.observation_encoder import ObservationEncoder
+from jopat_rl.modules.parts import ActionPart, LatentPart, TrackCoordinates, TrackPart, VisibilityPart, default_parts
 from jopat_rl.modules.policy import JOPATActor, make_jopat_policy
 from jopat_rl.modules.task_encoder import TaskEmbedding, TextTaskEncoder, task_index_of
 from jopat_rl.modules.track_patchifier import TrackHead, TrackPatchifier, VisibilityHead
@@ -22,6 +24,13 @@ __all__ = [
     "LatentPatchifier",
     "PooledPixelLatentEncoder",
     "SDXLVAELatentEncoder",
+    "ModalityPart",
+    "ActionPart",
+    "LatentPart",
+    "TrackPart",
+    "TrackCoordinates",
+    "VisibilityPart",
+    "default_parts",
     "Normalizer",
     "ObservationEncoder",
     "JOPATActor",

@@ -62,7 +62,6 @@ import torch
 from jopat_rl.devices import check_generator
 
 COMPILE_SCOPES = (None, "step", "loop")
-_HEADS = {"action": "action_head", "latent": "latent_head", "track": "track_head"}
 
 
 class FastSampler:
@@ -151,23 +150,20 @@ class FastSampler:
 
     # --- the network ----------------------------------------------------------------------------
     def _tokenize(self, m: str, x: torch.Tensor) -> torch.Tensor:
-        model = self.model
-        if m == "action":
-            return model.action_in(x)
-        return (model.latent_in if m == "latent" else model.track_in)(x, gemm=True)
+        return self.model.parts[m].tokenize(x, fast=True)
 
     def _denoise_step(self, x: dict, constants, weights, mods: list, final, last: bool) -> dict:
-        """Predictions of the sampled modalities for one step (+ visibility if ``last``).
+        """Predictions of the sampled modalities for one step (+ the output parts', e.g. visibility, if ``last``).
 
         ``mods[j]`` and ``final`` are this step's modulations; passing tensors (not the step index)
         lets one compiled graph serve every step.
         """
-        model = self.model
+        parts = self.model.parts
         tokens = {m: self._tokenize(m, v) for m, v in x.items()}
-        h = model.dit(tokens, modulation=(mods, final), constants=constants, weights=weights, fused=True)
-        out = {m: getattr(model, _HEADS[m])(h[m]) for m in x}
-        if last and self.cfg.has_visibility:
-            out["visibility"] = model.visibility_head(h["track"])
+        h = self.model.dit(tokens, modulation=(mods, final), constants=constants, weights=weights, fused=True)
+        out = {m: parts[m].decode(h[m]) for m in x}
+        if last:
+            out.update({n: p.decode(h[p.source]) for n, p in parts.items() if not p.diffused})
         return out
 
     def _ddim(self, m: str, x: torch.Tensor, out: torch.Tensor, i: int) -> torch.Tensor:
@@ -184,8 +180,8 @@ class FastSampler:
             mods = [m6[i] for m6 in const["mods"]]
             out = self._step_fn(x, const["constants"], const["weights"], mods, const["final"][i], last)
             x = {m: self._ddim(m, v, out[m], i) for m, v in x.items()}
-            if last and "visibility" in out:
-                extra["visibility"] = out["visibility"].float()
+            if last:
+                extra = {n: v.float() for n, v in out.items() if n not in x}
         return {**x, **fixed, **extra}
 
     # --- public API -------------------------------------------------------------------------------
@@ -220,11 +216,7 @@ class FastSampler:
         return self._to_raw(out)
 
     def _to_raw(self, out: dict) -> dict:
-        model = self.model
-        out["action"] = model.action_norm.denormalize(out["action"])
-        if "track" in out:
-            out["track"] = model.denormalize_tracks(out["track"])
-        return out
+        return self.model.to_raw(out)
 
     # --- CUDA graphs ---------------------------------------------------------------------------------
     def _predict_graphed(self, pixels_history, state, task_index, generator, fixed_action):

@@ -17,7 +17,7 @@ Examples:
     >>> from jopat_rl import JOPATConfig
     >>> from jopat_rl.modules import JointDiT
     >>> cfg = JOPATConfig.tiny()
-    >>> dit = JointDiT(cfg)
+    >>> dit = JointDiT.from_config(cfg)  # JointDiT({"action": 19, ..., "register": 4}, hidden_dim=128, ...)
     >>> tokens = {m: torch.randn(2, n, cfg.hidden_dim) for m, n in cfg.num_tokens.items() if m != "register"}
     >>> t = {m: torch.zeros(2, dtype=torch.long) for m in tokens}
     >>> out = dit(tokens, torch.randn(2, cfg.hidden_dim), t)
@@ -28,7 +28,7 @@ Examples:
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 import torch
@@ -69,12 +69,10 @@ def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, attn_mask: torc
               dropout_p: float = 0.0) -> torch.Tensor:
     """``F.scaled_dot_product_attention``; bf16 inputs that need gradients on the CPU run it in fp32.
 
-    PyTorch's CPU flash-attention backward in bf16 is ~4x slower than in fp32 at the tiny
-    preset's sizes (79 tokens, 4 heads of 32: 18.8 against 4.5 ms forward + backward, one
-    thread, AMX Xeon, torch 2.14), which undid bf16 autocast's gain on the GEMMs. At the paper
-    size (473 tokens, 12 heads of 64) bf16 would be faster (42 against 52 ms at batch 2), but
-    CPU training is the tiny preset's. Inference (no gradient) keeps bf16, whose forward is the
-    faster one. The output returns in ``q``'s dtype.
+    PyTorch's CPU flash-attention backward in bf16 is several times slower than in fp32 at the
+    tiny preset's sizes, which undoes bf16 autocast's gain on the GEMMs (docs/performance.md has
+    the measurements). Inference (no gradient) keeps bf16, whose forward is the faster one. The
+    output returns in ``q``'s dtype.
     """
     if q.dtype == torch.bfloat16 and q.device.type == "cpu" and q.requires_grad:
         with torch.autocast("cpu", enabled=False):
@@ -179,11 +177,12 @@ class JointDiT(nn.Module):
     keeps the training numbers exact; the precomputed path adds one constant per token instead.
     """
 
-    def __init__(self, cfg: JOPATConfig):
+    def __init__(self, num_tokens: Mapping[str, int], *, hidden_dim: int, depth: int, num_heads: int,
+                 mlp_ratio: float = 4.0, dropout: float = 0.0):
         super().__init__()
-        self.cfg = cfg
-        d = cfg.hidden_dim
-        counts = {m: n for m, n in cfg.num_tokens.items() if n > 0}
+        d = hidden_dim
+        self.num_registers = num_tokens.get("register", 0)
+        counts = {m: n for m, n in num_tokens.items() if n > 0}
         self.modalities = tuple(m for m in counts if m != "register")
         # Named index ranges into the one token sequence.
         self.slices: dict[str, slice] = {}
@@ -196,11 +195,18 @@ class JointDiT(nn.Module):
         self.cond_proj = nn.Linear(d * (1 + len(self.modalities)), d)
         self.pos_embed = nn.Parameter(torch.randn(1, self.seq_len, d) * 0.02)
         self.modality_embed = nn.ParameterDict({m: nn.Parameter(torch.randn(1, 1, d) * 0.02) for m in counts})
-        self.registers = nn.Parameter(torch.randn(1, cfg.num_registers, d) * 0.02)
-        self.blocks = nn.ModuleList(DiTBlock(d, cfg.num_heads, cfg.mlp_ratio, cfg.dropout) for _ in range(cfg.depth))
+        self.registers = nn.Parameter(torch.randn(1, self.num_registers, d) * 0.02)
+        self.blocks = nn.ModuleList(DiTBlock(d, num_heads, mlp_ratio, dropout) for _ in range(depth))
         self.final_adaLN = nn.Sequential(nn.SiLU(), nn.Linear(d, 2 * d))
         nn.init.zeros_(self.final_adaLN[-1].weight)
         nn.init.zeros_(self.final_adaLN[-1].bias)
+
+    @classmethod
+    def from_config(cls, cfg: JOPATConfig, num_tokens: Mapping[str, int] | None = None) -> JointDiT:
+        """The config's DiT; ``num_tokens`` (modality -> tokens, ``"register"`` last) defaults to the
+        config's (:attr:`JOPATConfig.num_tokens`)."""
+        return cls(cfg.num_tokens if num_tokens is None else num_tokens, hidden_dim=cfg.hidden_dim, depth=cfg.depth,
+                   num_heads=cfg.num_heads, mlp_ratio=cfg.mlp_ratio, dropout=cfg.dropout)
 
     def condition(
         self,
@@ -245,7 +251,7 @@ class JointDiT(nn.Module):
         pos = self.pos_embed
         offsets = {m: pos[:, self.slices[m]] + self.modality_embed[m] for m in self.modalities}
         fixed = {m: t + offsets[m] for m, t in (fixed_tokens or {}).items()}
-        if self.cfg.num_registers:
+        if self.num_registers:
             sl = self.slices["register"]
             fixed["register"] = (self.registers + self.modality_embed["register"] + pos[:, sl]).expand(batch, -1, -1)
         return TokenConstants(offsets, fixed)
@@ -253,13 +259,13 @@ class JointDiT(nn.Module):
     def _sequence(self, tokens: dict[str, torch.Tensor], constants: TokenConstants | None) -> torch.Tensor:
         if constants is None:
             parts = [tokens[m] + self.modality_embed[m] for m in self.modalities]
-            if self.cfg.num_registers:
+            if self.num_registers:
                 b = parts[0].shape[0]
                 parts.append(self.registers.expand(b, -1, -1) + self.modality_embed["register"])
             return torch.cat(parts, dim=1) + self.pos_embed
         parts = [constants.fixed[m] if m in constants.fixed else tokens[m] + constants.offsets[m]
                  for m in self.modalities]
-        if self.cfg.num_registers:
+        if self.num_registers:
             parts.append(constants.fixed["register"])
         return torch.cat(parts, dim=1)
 

@@ -144,11 +144,17 @@ def make_latent_encoder(cfg: JOPATConfig) -> nn.Module:
 
 
 class LatentPatchifier(nn.Module):
-    """``[B, F, C, h, w] -> [B, L_o, D]`` with a Conv3d of kernel = stride = ``latent_patch``."""
+    """``[B, F, C, h, w] -> [B, L_o, D]`` with a Conv3d of kernel = stride = ``patch`` over (time, h, w)."""
 
-    def __init__(self, cfg: JOPATConfig):
+    accepts_gemm = True  # forward(x, gemm=True): the sampler's one-GEMM path
+
+    def __init__(self, channels: int, patch: tuple[int, int, int], hidden_dim: int):
         super().__init__()
-        self.conv = nn.Conv3d(cfg.latent_channels, cfg.hidden_dim, kernel_size=cfg.latent_patch, stride=cfg.latent_patch)
+        self.conv = nn.Conv3d(channels, hidden_dim, kernel_size=tuple(patch), stride=tuple(patch))
+
+    @classmethod
+    def from_config(cls, cfg: JOPATConfig) -> LatentPatchifier:
+        return cls(cfg.latent_channels, cfg.latent_patch, cfg.hidden_dim)
 
     def forward(self, latent: torch.Tensor, gemm: bool = False) -> torch.Tensor:
         """``gemm=True``: the same map as one GEMM (see :func:`~jopat_rl.modules.patching.patch_embed`)."""
@@ -156,20 +162,25 @@ class LatentPatchifier(nn.Module):
 
 
 class LatentHead(nn.Module):
-    """``[B, L_o, D] -> [B, F, C, h, w]``: a zero-initialised linear layer per patch, then unpatchify."""
+    """``[B, L_o, D] -> [B, F, C, h, w]``: a zero-initialised linear layer per patch, then unpatchify.
 
-    def __init__(self, cfg: JOPATConfig):
+    ``frames``, ``channels`` and ``size`` (h = w) are the latent window's; ``patch`` the patchifier's."""
+
+    def __init__(self, frames: int, channels: int, size: int, patch: tuple[int, int, int], hidden_dim: int):
         super().__init__()
-        self.cfg = cfg
-        pt, ph, pw = cfg.latent_patch
-        self.linear = nn.Linear(cfg.hidden_dim, cfg.latent_channels * pt * ph * pw)
+        self.frames, self.size, self.patch = frames, size, tuple(patch)
+        pt, ph, pw = self.patch
+        self.linear = nn.Linear(hidden_dim, channels * pt * ph * pw)
         nn.init.zeros_(self.linear.weight)
         nn.init.zeros_(self.linear.bias)
 
+    @classmethod
+    def from_config(cls, cfg: JOPATConfig) -> LatentHead:
+        return cls(cfg.latent_frames, cfg.latent_channels, cfg.latent_size, cfg.latent_patch, cfg.hidden_dim)
+
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        cfg = self.cfg
-        size = (cfg.latent_frames, cfg.latent_size, cfg.latent_size)
-        return unpatchify_3d(self.linear(tokens), cfg.latent_patch, size).transpose(1, 2)
+        size = (self.frames, self.size, self.size)
+        return unpatchify_3d(self.linear(tokens), self.patch, size).transpose(1, 2)
 
 
 __all__ = [

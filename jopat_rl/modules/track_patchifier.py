@@ -15,11 +15,12 @@ Examples:
     >>> import torch
     >>> from jopat_rl import JOPATConfig
     >>> from jopat_rl.modules import TrackPatchifier, TrackHead, VisibilityHead
-    >>> cfg = JOPATConfig.paper_architecture()
-    >>> tokens = TrackPatchifier(cfg)(torch.zeros(2, 19, 625, 2))
+    >>> patchifier = TrackPatchifier(horizon=19, grid=(25, 25), patch=(2, 5, 5), time_padding=1, hidden_dim=768)
+    >>> tokens = patchifier(torch.zeros(2, 19, 625, 2))
     >>> tokens.shape
     torch.Size([2, 250, 768])
-    >>> TrackHead(cfg)(tokens).shape, VisibilityHead(cfg)(tokens).shape
+    >>> cfg = JOPATConfig.paper_architecture()  # the same shapes, read from a config
+    >>> TrackHead.from_config(cfg)(tokens).shape, VisibilityHead.from_config(cfg)(tokens).shape
     (torch.Size([2, 19, 625, 2]), torch.Size([2, 19, 625]))
 """
 
@@ -44,48 +45,72 @@ def tracks_to_grid(tracks: torch.Tensor, grid: tuple[int, int], time_padding: in
     return tracks.permute(0, 3, 1, 2).reshape(b, 2, t + time_padding, grid[0], grid[1])
 
 
-class TrackPatchifier(nn.Module):
-    """``tracks [B, H_p, N, 2] -> tokens [B, L_p, D]`` (Conv3d, kernel = stride = ``track_patch``)."""
+def track_shapes(cfg: JOPATConfig) -> dict:
+    """The track window's shapes in ``cfg``: the keyword arguments of the track modules."""
+    return dict(horizon=cfg.track_horizon, grid=tuple(cfg.track_grid), patch=tuple(cfg.track_patch),
+                time_padding=cfg.track_time_padding, hidden_dim=cfg.hidden_dim)
 
-    def __init__(self, cfg: JOPATConfig):
+
+class _TrackShapes(nn.Module):
+    """The shapes every track module is built from (``from_config`` reads them from a config)."""
+
+    def __init__(self, horizon: int, grid: tuple[int, int], patch: tuple[int, int, int], time_padding: int,
+                 hidden_dim: int):
         super().__init__()
-        self.cfg = cfg
-        self.conv = nn.Conv3d(2, cfg.hidden_dim, kernel_size=cfg.track_patch, stride=cfg.track_patch)
+        self.horizon, self.grid, self.patch = horizon, tuple(grid), tuple(patch)
+        self.time_padding, self.hidden_dim = time_padding, hidden_dim
+
+    @classmethod
+    def from_config(cls, cfg: JOPATConfig):
+        return cls(**track_shapes(cfg))
+
+    @property
+    def num_points(self) -> int:
+        return self.grid[0] * self.grid[1]
+
+
+class TrackPatchifier(_TrackShapes):
+    """``tracks [B, H_p, N, 2] -> tokens [B, L_p, D]`` (Conv3d, kernel = stride = ``patch``)."""
+
+    accepts_gemm = True  # forward(x, gemm=True): the sampler's one-GEMM path
+
+    def __init__(self, horizon: int, grid: tuple[int, int], patch: tuple[int, int, int], time_padding: int,
+                 hidden_dim: int):
+        super().__init__(horizon, grid, patch, time_padding, hidden_dim)
+        self.conv = nn.Conv3d(2, hidden_dim, kernel_size=self.patch, stride=self.patch)
 
     def forward(self, tracks: torch.Tensor, gemm: bool = False) -> torch.Tensor:
         """``gemm=True``: the same map as one GEMM (see :func:`~jopat_rl.modules.patching.patch_embed`)."""
-        cfg = self.cfg
-        check_shape("tracks", tracks, (cfg.track_horizon, cfg.num_track_points, 2))
-        g = tracks_to_grid(tracks, cfg.track_grid, cfg.track_time_padding)
+        check_shape("tracks", tracks, (self.horizon, self.num_points, 2))
+        g = tracks_to_grid(tracks, self.grid, self.time_padding)
         return patch_embed(self.conv, g, gemm)
 
 
-class _GridHead(nn.Module):
+class _GridHead(_TrackShapes):
     """Zero-initialised per-patch linear decoder back onto the (padded) track grid."""
 
-    def __init__(self, cfg: JOPATConfig, channels: int):
-        super().__init__()
-        self.cfg = cfg
-        self.channels = channels
-        pt, ph, pw = cfg.track_patch
-        self.linear = nn.Linear(cfg.hidden_dim, channels * pt * ph * pw)
+    channels = 2
+
+    def __init__(self, horizon: int, grid: tuple[int, int], patch: tuple[int, int, int], time_padding: int,
+                 hidden_dim: int):
+        super().__init__(horizon, grid, patch, time_padding, hidden_dim)
+        pt, ph, pw = self.patch
+        self.linear = nn.Linear(hidden_dim, self.channels * pt * ph * pw)
         nn.init.zeros_(self.linear.weight)
         nn.init.zeros_(self.linear.bias)
 
     def decode(self, tokens: torch.Tensor) -> torch.Tensor:
         """-> ``[B, H_p, N, channels]`` with the padded steps dropped."""
-        cfg = self.cfg
-        size = (cfg.padded_track_horizon, *cfg.track_grid)
-        x = unpatchify_3d(self.linear(tokens), cfg.track_patch, size)  # b, c, T', gh, gw
-        x = x[:, :, : cfg.track_horizon].flatten(3)  # b, c, H_p, N
+        size = (self.horizon + self.time_padding, *self.grid)
+        x = unpatchify_3d(self.linear(tokens), self.patch, size)  # b, c, T', gh, gw
+        x = x[:, :, : self.horizon].flatten(3)  # b, c, H_p, N
         return x.permute(0, 2, 3, 1)
 
 
 class TrackHead(_GridHead):
     """D_p: track tokens -> coordinate-noise prediction ``[B, H_p, N, 2]``."""
 
-    def __init__(self, cfg: JOPATConfig):
-        super().__init__(cfg, channels=2)
+    channels = 2
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         return self.decode(tokens)
@@ -94,11 +119,10 @@ class TrackHead(_GridHead):
 class VisibilityHead(_GridHead):
     """D_v: track tokens -> visibility logits ``[B, H_p, N]`` (trained with BCE)."""
 
-    def __init__(self, cfg: JOPATConfig):
-        super().__init__(cfg, channels=1)
+    channels = 1
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         return self.decode(tokens).squeeze(-1)
 
 
-__all__ = ["TrackPatchifier", "TrackHead", "VisibilityHead", "tracks_to_grid"]
+__all__ = ["TrackPatchifier", "TrackHead", "VisibilityHead", "tracks_to_grid", "track_shapes"]

@@ -1,19 +1,11 @@
-"""JOPATWorldModel: the encoders, the JointDiT, the heads and the DDIM sampler in one module.
+"""JOPATWorldModel: the encoders, the modality parts, the JointDiT and the DDIM sampler in one module.
 
-The diffused variables, in the normalised units the network sees:
-
-=============  ============================  ============================================
-modality       shape                          normalisation
-=============  ============================  ============================================
-``action``     ``[B, K, A]``                  min/max -> [-1, 1] (:class:`Normalizer`)
-``latent``     ``[B, 2, C, h, w]``            frozen target encoder (VAE scaling factor)
-``track``      ``[B, H_p, N, 2]``             pixels -> ``x / image_size * 2 - 1`` (paper), or
-                                             the displacement from the query point
-                                             ``(x - q) / image_size * 2 * scale``
-                                             (``track_coordinates="displacement"``)
-=============  ============================  ============================================
-
-plus the visibility logits ``[B, H_p, N]``, an output of the track tokens only.
+The model holds its parts by name (:attr:`JOPATWorldModel.parts`, :mod:`jopat_rl.modules.parts`):
+each diffused part (``action``, ``latent``, ``track``) tokenises its variable, decodes its
+prediction and maps raw units to the diffused variable and back; output parts (``visibility``)
+decode another part's tokens. ``JOPATWorldModel(cfg)`` builds the parts of ``cfg.variant``;
+``parts={...}`` gives others (a new modality defined outside the package), ``track_tokenizer=``
+swaps the track patchifier and ``obs_encoder=`` the conditioning encoder.
 
 Examples:
     >>> import torch
@@ -29,6 +21,8 @@ Examples:
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
+from types import MappingProxyType
 
 import torch
 from torch import nn
@@ -37,69 +31,88 @@ from jopat_rl.config import JOPATConfig
 from jopat_rl.devices import autocast_dtype_of, check_generator, sampling_autocast
 from jopat_rl.modules.ddim import DDIMSampler
 from jopat_rl.modules.joint_dit import JointDiT
-from jopat_rl.modules.latent_encoder import LatentHead, LatentPatchifier, make_latent_encoder
+from jopat_rl.modules.modality import ModalityPart
 from jopat_rl.modules.normalizer import Normalizer
 from jopat_rl.modules.observation_encoder import ObservationEncoder
-from jopat_rl.modules.track_patchifier import TrackHead, TrackPatchifier, VisibilityHead
-from jopat_rl.tracks.grid import query_grid
-from jopat_rl.validation import check_finite, check_shape, check_uint8
+from jopat_rl.modules.parts import default_parts
+from jopat_rl.validation import check_finite, check_shape
 from jopat_rl.weights import check_weights
 
 # State-dict prefix of the frozen target encoder: its weights live in their own folder, never in checkpoints.
 FROZEN_PREFIX = "target_encoder."
 
 
-def make_sampler(cfg: JOPATConfig) -> DDIMSampler:
-    """The config's DDIM sampler: its steps, per-modality prediction types and x0 clips."""
-    return DDIMSampler(cfg.num_train_timesteps, cfg.num_inference_steps,
-                       clip_sample={"action": cfg.clip_action, "track": cfg.clip_track},
+def make_sampler(cfg: JOPATConfig, parts: Mapping[str, ModalityPart] | None = None) -> DDIMSampler:
+    """The config's DDIM sampler: its steps, per-modality prediction types and x0 clips (the config's for
+    actions and tracks, and each part's own ``clip`` where it sets one)."""
+    clips = {"action": cfg.clip_action, "track": cfg.clip_track}
+    clips.update({n: p.clip for n, p in (parts or {}).items() if p.clip is not None})
+    return DDIMSampler(cfg.num_train_timesteps, cfg.num_inference_steps, clip_sample=clips,
                        prediction_type=cfg.prediction_type)
 
 
+def _check_parts(parts: Mapping[str, ModalityPart]) -> None:
+    if "action" not in parts or not parts["action"].diffused:
+        raise ValueError(f"parts must hold a diffused 'action' part (the policy's output), got {list(parts)}")
+    for name, part in parts.items():
+        if not isinstance(part, ModalityPart) or part.name != name:
+            raise TypeError(f"parts[{name!r}] must be a ModalityPart named {name!r}, got {part!r}")
+        if part.source is not None and part.source not in parts:
+            raise ValueError(f"part {name!r} decodes the tokens of {part.source!r}, which is not among {list(parts)}")
+        own = [n for n, _ in part.named_parameters(recurse=False)] + [n for n, _ in part.named_buffers(recurse=False)]
+        if own:
+            raise ValueError(f"part {name!r} holds {own} directly: hold parameters and buffers in a child module, "
+                             f"which the model registers (ModalityPart.registered_modules)")
+
+
 class JOPATWorldModel(nn.Module):
-    def __init__(self, cfg: JOPATConfig):
+    """The JOPAT world-action model.
+
+    Args:
+        cfg: the model's :class:`~jopat_rl.JOPATConfig` (shapes, sampler, encoders).
+        parts: ``{name: ModalityPart}`` in sequence order; None: the parts of ``cfg.variant``
+            (:func:`~jopat_rl.modules.parts.default_parts`). Must hold an ``"action"`` part.
+        track_tokenizer: replaces the track patchifier of the default parts (``tracks [B, H_p, N, 2] ->
+            tokens [B, L_p, D]`` with the patchifier's token count, which the track head decodes).
+        obs_encoder: replaces the config's :class:`ObservationEncoder` (``pixels, state, task -> [B, D]``).
+    """
+
+    def __init__(self, cfg: JOPATConfig, parts: Mapping[str, ModalityPart] | None = None, *,
+                 track_tokenizer: nn.Module | None = None, obs_encoder: nn.Module | None = None):
         super().__init__()
+        if parts is not None and track_tokenizer is not None:
+            raise ValueError("give track_tokenizer= or parts=, not both (build the track part with the tokenizer)")
         check_weights(cfg)  # every missing pretrained weight named at once, before any is loaded
         self.cfg = cfg
-        d = cfg.hidden_dim
-        self.obs_encoder = ObservationEncoder(cfg)
-        self.action_norm = Normalizer(cfg.action_dim)
+        self.obs_encoder = ObservationEncoder(cfg) if obs_encoder is None else obs_encoder
         if cfg.state_dim > 0:
             self.state_norm = Normalizer(cfg.state_dim)
-        self.action_in = nn.Sequential(nn.Linear(cfg.action_dim, d), nn.SiLU(), nn.Linear(d, d))
-        self.action_head = nn.Linear(d, cfg.action_dim)
-        nn.init.zeros_(self.action_head.weight)
-        nn.init.zeros_(self.action_head.bias)
-        if cfg.has_latent:
-            self.target_encoder = make_latent_encoder(cfg)
-            self.target_encoder.requires_grad_(False)
-            self.latent_in = LatentPatchifier(cfg)
-            self.latent_head = LatentHead(cfg)
-        if cfg.has_track:
-            self.track_in = TrackPatchifier(cfg)
-            self.track_head = TrackHead(cfg)
-            if cfg.track_coordinates == "displacement":
-                # The data's query grid, derived from the config, so not saved in checkpoints.
-                queries = query_grid(cfg.image_size, cfg.image_size, cfg.track_grid[0])
-                self.register_buffer("track_queries", queries, persistent=False)
-        if cfg.has_visibility:
-            self.visibility_head = VisibilityHead(cfg)
-        self.dit = JointDiT(cfg)
-        self.sampler = make_sampler(cfg)
+        # built after the encoder and before the DiT, as the seeds' initial weights assume
+        parts = default_parts(cfg, track_tokenizer) if parts is None else dict(parts)
+        _check_parts(parts)
+        for part in parts.values():
+            for name, module in part.registered_modules().items():
+                if name in self._modules or hasattr(self, name):
+                    raise ValueError(f"part {part.name!r}: the model already has a {name!r}")
+                self.add_module(name, module)
+        self._parts = parts  # not a child: its modules are registered above under their state-dict names
+        counts = {n: p.num_tokens for n, p in parts.items() if p.diffused}
+        self.dit = JointDiT.from_config(cfg, {**counts, "register": cfg.num_registers})
+        self.sampler = make_sampler(cfg, parts)
 
-    # --- shapes ----------------------------------------------------------------------------
+    # --- parts and shapes ------------------------------------------------------------------
+    @property
+    def parts(self) -> Mapping[str, ModalityPart]:
+        """The parts by name, in sequence order (read-only)."""
+        return MappingProxyType(self._parts)
+
     @property
     def modalities(self) -> tuple[str, ...]:
+        """The diffused parts, in sequence order."""
         return self.dit.modalities
 
     def sample_shapes(self, batch: int) -> dict[str, tuple[int, ...]]:
-        cfg = self.cfg
-        shapes = {"action": (batch, cfg.action_horizon, cfg.action_dim)}
-        if cfg.has_latent:
-            shapes["latent"] = (batch, cfg.latent_frames, cfg.latent_channels, cfg.latent_size, cfg.latent_size)
-        if cfg.has_track:
-            shapes["track"] = (batch, cfg.track_horizon, cfg.num_track_points, 2)
-        return shapes
+        return {m: (batch, *self._parts[m].sample_shape) for m in self.modalities}
 
     def check_fixed(self, fixed: dict[str, torch.Tensor] | None) -> dict[str, torch.Tensor]:
         fixed = dict(fixed or {})
@@ -132,29 +145,17 @@ class JOPATWorldModel(nn.Module):
             state = self.state_norm.normalize(state.float())
         return self.obs_encoder(pixels_history, state, task_index)
 
-    @torch.no_grad()
     def encode_future(self, future_pixels: torch.Tensor) -> torch.Tensor:
-        """Frozen target latents ``[B, F, C, h, w]`` of ``future_pixels [B, F, 3, H, W]``."""
-        cfg = self.cfg
-        check_shape("future_pixels", future_pixels, (cfg.latent_frames, 3, cfg.image_size, cfg.image_size))
-        check_uint8("future_pixels", future_pixels)
-        b = future_pixels.shape[0]
-        z = self.target_encoder(future_pixels.flatten(0, 1))
-        return z.view(b, cfg.latent_frames, *z.shape[1:])
+        """Frozen target latents ``[B, F, C, h, w]`` of ``future_pixels [B, F, 3, H, W]`` (the latent part's)."""
+        return self._parts["latent"].encode(future_pixels)
 
     def normalize_tracks(self, tracks_px: torch.Tensor) -> torch.Tensor:
         """Pixel tracks ``[..., H_p, N, 2]`` -> the diffused track variable (``cfg.track_coordinates``)."""
-        cfg = self.cfg
-        if cfg.track_coordinates == "displacement":
-            return (tracks_px - self.track_queries) / cfg.image_size * (2 * cfg.track_displacement_scale)
-        return tracks_px / cfg.image_size * 2 - 1
+        return self._parts["track"].normalize(tracks_px)
 
     def denormalize_tracks(self, tracks: torch.Tensor) -> torch.Tensor:
         """The inverse of :meth:`normalize_tracks`: pixels."""
-        cfg = self.cfg
-        if cfg.track_coordinates == "displacement":
-            return tracks / (2 * cfg.track_displacement_scale) * cfg.image_size + self.track_queries
-        return (tracks + 1) / 2 * cfg.image_size
+        return self._parts["track"].denormalize(tracks)
 
     # --- denoiser -------------------------------------------------------------------------------
     def denoise(
@@ -164,21 +165,10 @@ class JOPATWorldModel(nn.Module):
         cond: torch.Tensor,
         keep: dict[str, torch.Tensor] | None = None,
     ) -> dict[str, torch.Tensor]:
-        """Noise predictions per modality (and ``"visibility"`` logits) for noisy inputs ``x``."""
-        tokens = {"action": self.action_in(x["action"])}
-        if self.cfg.has_latent:
-            tokens["latent"] = self.latent_in(x["latent"])
-        if self.cfg.has_track:
-            tokens["track"] = self.track_in(x["track"])
-        h = self.dit(tokens, cond, timesteps, keep)
-        out = {"action": self.action_head(h["action"])}
-        if self.cfg.has_latent:
-            out["latent"] = self.latent_head(h["latent"])
-        if self.cfg.has_track:
-            out["track"] = self.track_head(h["track"])
-        if self.cfg.has_visibility:
-            out["visibility"] = self.visibility_head(h["track"])
-        return out
+        """Predictions per diffused part, and each output part's (``"visibility"`` logits), for noisy inputs ``x``."""
+        parts = self._parts
+        h = self.dit({m: parts[m].tokenize(x[m]) for m in self.modalities}, cond, timesteps, keep)
+        return {n: p.decode(h[n] if p.diffused else h[p.source]) for n, p in parts.items()}
 
     def sample(
         self,
@@ -237,8 +227,7 @@ class JOPATWorldModel(nn.Module):
         so each row can have its own noise stream (``jopat_rl.evaluation.parallel``: per-episode noise).
         """
         if fixed_action is not None:  # forward dynamics: NaN actions would give NaN tracks silently
-            cfg = self.cfg
-            check_shape("fixed_action", fixed_action, (cfg.action_horizon, cfg.action_dim))
+            check_shape("fixed_action", fixed_action, self._parts["action"].sample_shape)
             check_finite("fixed_action", fixed_action)
         if fast and precision not in (None, "fp32"):
             if noise is not None:
@@ -253,11 +242,15 @@ class JOPATWorldModel(nn.Module):
         with sampling_autocast(precision, pixels_history.device):
             cond = self.encode_observation(pixels_history, state, task_index)
         cond = cond.float() if cond.dtype in (torch.bfloat16, torch.float16) else cond
-        fixed = None if fixed_action is None else {"action": self.action_norm.normalize(fixed_action)}
+        fixed = None if fixed_action is None else {"action": self._parts["action"].normalize(fixed_action)}
         out = self.sample(cond, fixed=fixed, noise=noise, generator=generator, fast=fast, precision=precision)
-        out["action"] = self.action_norm.denormalize(out["action"])
-        if "track" in out:
-            out["track"] = self.denormalize_tracks(out["track"])
+        return self.to_raw(out)
+
+    def to_raw(self, out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """``out`` with each diffused part's sample in raw units (actions, track pixels), in place."""
+        for m in self.modalities:
+            if m in out:
+                out[m] = self._parts[m].denormalize(out[m])
         return out
 
     def with_sampling(self, **changes) -> JOPATWorldModel:
@@ -274,7 +267,7 @@ class JOPATWorldModel(nn.Module):
         other._modules = dict(self._modules)
         other.__dict__.pop("_fast_samplers", None)  # built for the old settings
         other.cfg = self.cfg.replace(**changes)
-        other.sampler = make_sampler(other.cfg).to(self.action_head.weight.device)
+        other.sampler = make_sampler(other.cfg, self._parts).to(self.action_head.weight.device)
         return other
 
     # --- persistence ------------------------------------------------------------------------------
@@ -302,7 +295,7 @@ class JOPATWorldModel(nn.Module):
         payload = read_checkpoint(path)
         if "config" not in payload or "state_dict" not in payload:
             raise ValueError(f"{path} is not a JOPATWorldModel.save file (keys {sorted(payload)[:6]})")
-        cfg = JOPATConfig.from_dict({**payload["config"], **config_overrides}, legacy=True)
+        cfg = JOPATConfig.from_dict({**payload["config"], **config_overrides})
         model = cls(cfg)
         load_state_strictly(model, payload["state_dict"], f"checkpoint {path}", ignore_prefix=FROZEN_PREFIX)
         return model.to(map_location) if map_location not in (None, "cpu") else model
@@ -325,7 +318,7 @@ class JOPATWorldModel(nn.Module):
         from jopat_rl.pretrained import check_frozen, read_pretrained
 
         saved = read_pretrained(directory)
-        cfg = JOPATConfig.from_dict({**saved["config"], **config_overrides}, legacy=True)
+        cfg = JOPATConfig.from_dict({**saved["config"], **config_overrides})
         model = cls(cfg)
         check_frozen(saved["frozen"], model, f"from_pretrained({str(directory)!r})")
         load_state_strictly(model, saved["state_dict"], f"model directory {directory}", ignore_prefix=FROZEN_PREFIX)

@@ -1,13 +1,15 @@
 """JOPATLoss: the joint denoising objective of section 3.3 as a TorchRL ``LossModule``.
 
-For each modality ``m`` present in the variant an independent ``tau_m`` is drawn per
-sample, ``x_tau = sqrt(abar) x_0 + sqrt(1 - abar) eps`` is formed, and the MSE against the
+For each diffused part ``m`` of the world model (:attr:`JOPATWorldModel.parts`, in sequence
+order) an independent ``tau_m`` is drawn per sample, ``x_tau = sqrt(abar) x_0 + sqrt(1 - abar) eps`` is formed, and the MSE against the
 modality's target is taken on actions, visual latents and track coordinates: ``eps`` for the
 paper's epsilon prediction, or ``x_0`` / diffusers' velocity when ``JOPATConfig.prediction_type``
 says so for that modality (:meth:`~jopat_rl.modules.DDIMSampler.training_target`); visibility
-logits get a BCE. The
-returned terms are already weighted by the config's lambdas, so the training loss is the sum
-of the ``loss_*`` entries (TorchRL convention).
+logits get a BCE. Each part gives its target and its loss terms
+(:meth:`ModalityPart.target`, :meth:`ModalityPart.loss_terms`), so a new modality trains without
+a change here. The returned terms are already weighted (``lambda_*`` arguments, by default the
+parts' weights, i.e. the config's lambdas), so the training loss is the sum of the ``loss_*``
+entries (TorchRL convention).
 
 Action-free samples (``is_action_free=True``): their action tokens get pure noise at
 ``tau_a = T - 1``, are removed as attention keys, their ``tau_a`` embedding is detached and
@@ -48,34 +50,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
 from jopat_rl import keys
+from jopat_rl.modules.modality import masked_mean, optional_mask
 from jopat_rl.modules.world_model import JOPATWorldModel
-from jopat_rl.validation import check_finite, check_probability, check_shape, require
-
-
-def masked_mean(err: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean of ``err`` over the entries where ``mask`` (broadcast from the left) is True.
-
-    An all-False mask gives an exact 0 with zero gradient, not NaN.
-    """
-    mask = mask.reshape(mask.shape + (1,) * (err.ndim - mask.ndim)).to(err.dtype)
-    denom = mask.expand_as(err).sum().clamp(min=1.0)
-    return (err * mask).sum() / denom
-
-
-def _optional_mask(td: TensorDictBase, key: NestedKey, shape: tuple, device, default: bool = True) -> torch.Tensor:
-    """A boolean mask entry reshaped to ``shape``, or ``default`` everywhere when absent."""
-    mask = td.get(key, None)
-    if mask is None:
-        return torch.full(shape, default, dtype=torch.bool, device=device)
-    if mask.numel() != torch.Size(shape).numel():
-        raise ValueError(f"key {key!r}: expected shape {list(shape)}, got {list(mask.shape)}")
-    return mask.reshape(shape).bool()
+from jopat_rl.validation import check_shape, require
 
 
 class JOPATLoss(LossModule):
@@ -83,8 +65,12 @@ class JOPATLoss(LossModule):
 
     Args:
         world_model: the :class:`~jopat_rl.modules.JOPATWorldModel` to train.
+        lambda_action, lambda_latent, lambda_track, lambda_visibility: weights of the ``loss_*``
+            terms; None: the part's ``loss_weight`` (the config's ``lambda_*``).
+        loss_weights: weights of other parts by name (e.g. a modality added from outside the package).
 
-    Keys are set with :meth:`set_keys`, e.g. ``loss.set_keys(action_chunk="actions")``.
+    Keys are set with :meth:`set_keys`, e.g. ``loss.set_keys(action_chunk="actions")``; a part's key
+    name that is no accepted key is read from the batch as it is.
     """
 
     @dataclass
@@ -121,46 +107,44 @@ class JOPATLoss(LossModule):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    out_keys = ["loss_action", "loss_latent", "loss_track", "loss_visibility"]
 
-    def __init__(self, world_model: JOPATWorldModel):
+    def __init__(self, world_model: JOPATWorldModel, *, lambda_action: float | None = None,
+                 lambda_latent: float | None = None, lambda_track: float | None = None,
+                 lambda_visibility: float | None = None, loss_weights: dict[str, float] | None = None):
         super().__init__()
         self.world_model = world_model
+        given = {"action": lambda_action, "latent": lambda_latent, "track": lambda_track,
+                 "visibility": lambda_visibility, **(loss_weights or {})}
+        parts = world_model.parts
+        unknown = sorted(n for n, w in given.items() if w is not None and n not in parts)
+        if unknown:
+            raise ValueError(f"JOPATLoss: loss weights for {unknown}, but the world model's parts are {list(parts)}")
+        self.loss_weights = {n: float(p.loss_weight if given.get(n) is None else given[n]) for n, p in parts.items()}
+        negative = {n: w for n, w in self.loss_weights.items() if not w >= 0}
+        if negative:
+            raise ValueError(f"JOPATLoss: loss weights must be >= 0, got {negative}")
+        self.out_keys = [f"loss_{n}" for n in parts]
+
+    def _key(self, name: str) -> NestedKey:
+        """The batch key of a part's key name: the accepted key of that name, else the name itself."""
+        return getattr(self.tensor_keys, name, name)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
 
     @property
     def in_keys(self):
-        k, cfg = self.tensor_keys, self.world_model.cfg
-        out = [k.pixels_history, k.action_chunk]
-        if cfg.has_latent:
-            out.append(k.future_pixels)
-        if cfg.has_track:
-            out.append(k.tracks)
-        if cfg.has_visibility:
-            out.append(k.visibility)
-        return out
+        k = self.tensor_keys
+        return [k.pixels_history, *(self._key(n) for p in self.world_model.parts.values() for n in p.in_keys())]
 
     # --- window shapes ----------------------------------------------------------------------------
     def _check_windows(self, td: TensorDictBase) -> None:
         """Refuse windows built for another config (e.g. another ``action_horizon`` or ``track_horizon``)."""
         k, cfg = self.tensor_keys, self.world_model.cfg
-        s = cfg.image_size
-        expected = [
-            (k.pixels_history, cfg.pixels_history_shape,
-             f"obs_history={cfg.obs_history}, num_views={cfg.num_views}, image_size={s}"),
-            (k.action_chunk, (cfg.action_horizon, cfg.action_dim),
-             f"action_horizon (K)={cfg.action_horizon}, action_dim={cfg.action_dim}"),
-        ]
-        if cfg.has_latent and td.get(k.future_latent, None) is None:
-            expected.append((k.future_pixels, (cfg.latent_frames, 3, s, s),
-                             f"latent_frames={cfg.latent_frames}, image_size={s}"))
-        track = f"track_horizon (H_p)={cfg.track_horizon}, track_grid={cfg.track_grid} (N={cfg.num_track_points})"
-        if cfg.has_track:
-            expected.append((k.tracks, (cfg.track_horizon, cfg.num_track_points, 2), track))
-        if cfg.has_visibility:
-            expected.append((k.visibility, (cfg.track_horizon, cfg.num_track_points), track))
+        expected = [(k.pixels_history, cfg.pixels_history_shape,
+                     f"obs_history={cfg.obs_history}, num_views={cfg.num_views}, image_size={cfg.image_size}")]
+        for part in self.world_model.parts.values():
+            expected += part.windows(td, self._key)
         for key, shape, fields in expected:
             value = td.get(key, None)
             if value is None:  # a missing key is named where it is required
@@ -171,38 +155,12 @@ class JOPATLoss(LossModule):
                 raise ValueError(f"{err}: the world model's JOPATConfig has {fields}; build the windows with "
                                  f"WindowSpec.from_config(cfg) of the model's config") from None
 
-    # --- targets ------------------------------------------------------------------------------
-    def _targets(self, td: TensorDictBase, b: int) -> tuple[dict, dict]:
-        """Clean normalised targets ``x0`` and validity masks per modality (window shapes were
-        checked by :meth:`_check_windows`)."""
-        k, model, cfg = self.tensor_keys, self.world_model, self.world_model.cfg
+    def _targets(self, td: TensorDictBase, action_free: torch.Tensor) -> tuple[dict, dict]:
+        """Clean normalised targets ``x0`` and validity masks per part (window shapes were checked by
+        :meth:`_check_windows`)."""
         x0, masks = {}, {}
-        action = require(td, k.action_chunk)
-        action_free = _optional_mask(td, k.is_action_free, (b,), action.device, default=False)
-        # Action-free samples may hold NaN placeholders; only labelled actions must be finite.
-        check_finite(str(k.action_chunk), action, valid=~action_free)
-        action = torch.where(action_free[:, None, None], torch.zeros_like(action), action)
-        x0["action"] = model.action_norm.normalize(action.float())
-        action_mask = _optional_mask(td, k.action_mask, (b, cfg.action_horizon), action.device)
-        masks["action"] = action_mask & ~action_free[:, None]
-        masks["action_free"] = action_free
-        if cfg.has_latent:
-            latent = td.get(k.future_latent, None)
-            shape = (cfg.latent_frames, cfg.latent_channels, cfg.latent_size, cfg.latent_size)
-            if latent is None:
-                latent = model.encode_future(require(td, k.future_pixels, " (or give future_latent)"))
-            check_shape(str(k.future_latent), latent, shape)
-            x0["latent"] = latent.float()
-            masks["latent"] = _optional_mask(td, k.future_mask, (b,), latent.device)
-        if cfg.has_track:
-            tracks = require(td, k.tracks)
-            check_finite(str(k.tracks), tracks)
-            x0["track"] = model.normalize_tracks(tracks.float())
-            masks["track"] = _optional_mask(td, k.track_mask, (b, cfg.track_horizon), tracks.device)
-        if cfg.has_visibility:
-            vis = require(td, k.visibility)
-            check_probability(str(k.visibility), vis)
-            x0["visibility"] = vis.float()
+        for name, part in self.world_model.parts.items():
+            x0[name], masks[name] = part.target(td, self._key, action_free)
         return x0, masks
 
     # --- forward -----------------------------------------------------------------------------------
@@ -221,8 +179,8 @@ class JOPATLoss(LossModule):
         state = require(tensordict, k.state) if cfg.state_dim > 0 else None
         task = require(tensordict, k.task_index) if cfg.task_conditioning != "none" else None
         cond = model.encode_observation(pixels, state, task)
-        x0, masks = self._targets(tensordict, b)
-        action_free = masks["action_free"]
+        action_free = optional_mask(tensordict, k.is_action_free, (b,), pixels.device, default=False)
+        x0, masks = self._targets(tensordict, action_free)
         sampler = model.sampler
         device = cond.device
 
@@ -240,19 +198,11 @@ class JOPATLoss(LossModule):
         keep = None if tensordict.get(k.is_action_free, None) is None else {"action": ~action_free}
         pred = model.denoise(noisy, timesteps, cond, keep=keep)
 
-        w = {"action": cfg.lambda_action, "latent": cfg.lambda_latent, "track": cfg.lambda_track}
         out = {}
-        for m, name in (("action", "loss_action"), ("latent", "loss_latent"), ("track", "loss_track")):
-            if m in pred:
-                err = (pred[m] - target[m]).pow(2)
-                out[name] = w[m] * masked_mean(err, masks[m])
-        if "visibility" in pred:
-            logits = pred["visibility"]
-            bce = F.binary_cross_entropy_with_logits(logits, x0["visibility"], reduction="none")
-            out["loss_visibility"] = cfg.lambda_visibility * masked_mean(bce, masks["track"])
-            with torch.no_grad():
-                correct = ((logits > 0) == x0["visibility"].bool()).float()
-                out["visibility_accuracy"] = masked_mean(correct, masks["track"])
+        for name, part in model.parts.items():
+            terms = part.loss_terms(pred[name], target.get(name, x0[name]), masks[name])
+            out[f"loss_{name}"] = self.loss_weights[name] * terms.pop(f"loss_{name}")
+            out.update(terms)
         out["action_free_fraction"] = action_free.float().mean()
         return TensorDict(out, batch_size=[])
 

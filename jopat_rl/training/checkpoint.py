@@ -160,7 +160,7 @@ def load_world_model(path: str | os.PathLike, use_ema: bool = True, **config_ove
     if missing:
         raise ValueError(f"{path}: not a JOPAT checkpoint: keys {missing} are missing (found {sorted(payload)[:8]}); "
                          f"expected a file written by jopat_rl.training.train or JOPATWorldModel.save")
-    cfg = JOPATConfig.from_dict({**payload["config"], **config_overrides}, legacy=True)
+    cfg = JOPATConfig.from_dict({**payload["config"], **config_overrides})
     model = JOPATWorldModel(cfg)
     state = payload["ema"]["state"] if use_ema and payload.get("ema") else payload["model"]
     _load_model_state(model, state, str(path))
