@@ -1,7 +1,6 @@
 import pytest
 
 from jopat_rl import VARIANTS, JOPATConfig
-from jopat_rl.config import REMOVED_FIELDS
 from jopat_rl.training import TrainConfig
 
 
@@ -104,15 +103,9 @@ def test_variants_drop_modalities():
 
 
 # ---------------------------------------------------------------- one place for optimisation settings
-OLD_OPTIMISATION = {"learning_rate": 1e-4, "weight_decay": 1e-6, "adam_betas": [0.9, 0.999], "batch_size_pretrain": 144,
-                    "batch_size_finetune": 72, "lr_schedule_pretrain": "constant", "lr_schedule_finetune": "cosine",
-                    "warmup_steps": 1000}
-
-
 def test_optimisation_settings_are_not_model_fields():
-    assert set(OLD_OPTIMISATION) == REMOVED_FIELDS
     cfg = JOPATConfig.paper_architecture()
-    for name in REMOVED_FIELDS:
+    for name in ("learning_rate", "weight_decay", "adam_betas", "batch_size_pretrain", "warmup_steps"):
         assert not hasattr(cfg, name)
     with pytest.raises(TypeError, match="learning_rate"):
         JOPATConfig.tiny(learning_rate=5e-4)
@@ -132,42 +125,12 @@ def test_train_config_paper_presets_split_the_global_batch():
         TrainConfig(batch_size=0).validate()
 
 
-def test_old_config_dicts_drop_the_removed_optimisation_fields():
+def test_from_dict_refuses_unknown_fields():
     c = JOPATConfig.tiny()
-    assert JOPATConfig.from_dict({**c.to_dict(), **OLD_OPTIMISATION}, legacy=True) == c
-    # outside the checkpoint loaders a removed field is an error, not silently ignored
-    with pytest.raises(ValueError, match=r"\['learning_rate'\] are optimisation settings: set them in TrainConfig"):
-        JOPATConfig.from_dict({**c.to_dict(), "learning_rate": -1})
-    with pytest.raises(ValueError, match=r"unknown fields \['learning_rat'\]"):  # anything else is still refused
-        JOPATConfig.from_dict({**c.to_dict(), "learning_rat": 1e-4})
-
-
-def test_old_checkpoints_with_the_removed_fields_still_load(tmp_path):
-    import torch
-
-    from jopat_rl.checkpoint_io import config_mismatch
-    from jopat_rl.modules import JOPATWorldModel
-    from jopat_rl.training import CheckpointManager, load_world_model
-
-    torch.manual_seed(0)
-    model = JOPATWorldModel(JOPATConfig.tiny(depth=1))
-    path = CheckpointManager(tmp_path / "ckpt").save(1, model)
-    payload = torch.load(path, weights_only=True)
-    payload["config"].update(OLD_OPTIMISATION)  # as written before the fields moved to TrainConfig
-    torch.save(payload, path)
-    assert config_mismatch(payload["config"], model.cfg.to_dict()) == {}
-    loaded = load_world_model(path, use_ema=False)
-    assert loaded.cfg == model.cfg
-    target = JOPATWorldModel(JOPATConfig.tiny(depth=1))
-    CheckpointManager(tmp_path / "ckpt").load(path, model=target, restore_rng=False)
-    for (k, a), b in zip(model.state_dict().items(), target.state_dict().values()):
-        torch.testing.assert_close(a, b, msg=k)
-    # the JOPATWorldModel.save format too
-    model.save(tmp_path / "model.pt")
-    saved = torch.load(tmp_path / "model.pt", weights_only=True)
-    saved["config"].update(OLD_OPTIMISATION)
-    torch.save(saved, tmp_path / "model.pt")
-    assert JOPATWorldModel.load(tmp_path / "model.pt").cfg == model.cfg
+    assert JOPATConfig.from_dict(c.to_dict()) == c
+    for name in ("learning_rate", "learning_rat"):  # an optimisation setting is no model field either
+        with pytest.raises(ValueError, match=rf"unknown fields \['{name}'\]"):
+            JOPATConfig.from_dict({**c.to_dict(), name: 1e-4})
 
 
 # ---------------------------------------------------------------- nonsense values get named errors

@@ -9,10 +9,10 @@ from jopat_rl.modules import JOPATWorldModel
 from jopat_rl.objectives import JOPATLoss
 
 
-def _loss_and_grads(model, batch, seed=0):
+def _loss_and_grads(model, batch, seed=0, **loss_weights):
     torch.manual_seed(seed)
     model.zero_grad()
-    out = JOPATLoss(model)(batch.clone())
+    out = JOPATLoss(model, **loss_weights)(batch.clone())
     total = sum(v for k, v in out.items() if k.startswith("loss_"))
     total.backward()
     grads = {n: (p.grad.clone() if p.grad is not None else torch.zeros_like(p)) for n, p in model.named_parameters()}
@@ -142,10 +142,16 @@ def test_loss_weights_scale_terms():
     model = JOPATWorldModel(cfg)
     batch = make_batch(cfg, 2)
     base = _loss_and_grads(model, batch)[0]
-    model.cfg = cfg.replace(lambda_track=3.0, lambda_visibility=0.0)
-    scaled = _loss_and_grads(model, batch)[0]
+    scaled = _loss_and_grads(model, batch, lambda_track=3.0, lambda_visibility=0.0)[0]
     torch.testing.assert_close(scaled["loss_track"], 3 * base["loss_track"])
     assert scaled["loss_visibility"].item() == 0.0
+    # the defaults are the config's lambdas, read by the parts
+    from_config = _loss_and_grads(JOPATWorldModel(cfg.replace(lambda_track=3.0)), batch)[0]
+    torch.testing.assert_close(from_config["loss_track"], 3 * base["loss_track"])
+    with pytest.raises(ValueError, match=r"loss weights must be >= 0, got \{'track': -1.0\}"):
+        JOPATLoss(model, lambda_track=-1.0)
+    with pytest.raises(ValueError, match=r"loss weights for \['latent'\], but the world model's parts are"):
+        JOPATLoss(JOPATWorldModel(cfg.replace(variant="track_only")), lambda_latent=2.0)
 
 
 @pytest.mark.parametrize("prediction_type", ["sample", "v_prediction"])

@@ -47,10 +47,10 @@ def test_tracks_to_grid_layout_and_padding():
 
 def test_track_branch_shapes_paper():
     cfg = JOPATConfig.paper_architecture()
-    tok = TrackPatchifier(cfg)(torch.randn(3, 19, 625, 2))
+    tok = TrackPatchifier.from_config(cfg)(torch.randn(3, 19, 625, 2))
     assert tok.shape == (3, 250, 768)
-    assert TrackHead(cfg)(tok).shape == (3, 19, 625, 2)
-    assert VisibilityHead(cfg)(tok).shape == (3, 19, 625)
+    assert TrackHead.from_config(cfg)(tok).shape == (3, 19, 625, 2)
+    assert VisibilityHead.from_config(cfg)(tok).shape == (3, 19, 625)
 
 
 def test_track_head_inverts_the_patchifier_layout():
@@ -59,7 +59,7 @@ def test_track_head_inverts_the_patchifier_layout():
     drops exactly the replicated padding step and puts x/y back in their channels."""
     cfg = JOPATConfig.tiny()  # 100-d patches (2 x 2 x 5 x 5) in a 128-d token
     torch.manual_seed(0)
-    patchifier, head = TrackPatchifier(cfg), TrackHead(cfg)
+    patchifier, head = TrackPatchifier.from_config(cfg), TrackHead.from_config(cfg)
     w = patchifier.conv.weight.reshape(cfg.hidden_dim, -1)  # [D, 2*pt*ph*pw]
     with torch.no_grad():
         patchifier.conv.bias.zero_()
@@ -103,7 +103,7 @@ def test_new_diffusion_fields_are_validated():
 
 def test_visibility_is_never_an_input():
     cfg = JOPATConfig.tiny()
-    patchifier = TrackPatchifier(cfg)
+    patchifier = TrackPatchifier.from_config(cfg)
     assert patchifier.conv.in_channels == 2
     import inspect
 
