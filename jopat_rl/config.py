@@ -2,7 +2,7 @@
 
 The ``paper`` preset is the paper's model: the model rows of the paper's hyperparameter table
 (appendix, ``tab:hyperparams``) with its pretrained encoders (SDXL VAE, ImageNet ResNet-18), loaded
-from local files (:mod:`jopat_rl.weights`). ``paper_architecture`` has the same shapes with
+from local files (:mod:`jopat_rl.pretrained_weights`). ``paper_architecture`` has the same shapes with
 weight-free stand-in encoders, for tests and CPU benchmarks. ``tiny`` keeps every structural choice but shrinks the sizes so the
 whole model trains on 2 CPU cores. Validation in ``__post_init__`` explains each violated
 constraint instead of letting a shape error surface deep inside the model.
@@ -93,7 +93,7 @@ class JOPATConfig:
     # Local file with torchvision's ResNet-18 ImageNet state_dict (resnet18-f37072fd.pth); None: random init.
     encoder_weights: str | None = None
     # "pooled_pixels" (weight-free stand-in) or "sdxl_vae" (the paper's; needs latent_encoder_path).
-    # The field defaults are the stand-ins; paper() sets the paper's (jopat_rl/weights.py).
+    # The field defaults are the stand-ins; paper() sets the paper's (jopat_rl/pretrained_weights.py).
     latent_encoder: str = "pooled_pixels"
     latent_encoder_path: str | None = None  # local diffusers folder of the SDXL VAE
     depth: int = 12
@@ -146,12 +146,12 @@ class JOPATConfig:
         The weights load from local paths: ``latent_encoder_path`` (a diffusers folder) and
         ``encoder_weights`` (torchvision's ``resnet18-f37072fd.pth``). Those not given (or given as
         None) default to the weights directory, ``$JOPAT_WEIGHTS`` or ``~/.cache/jopat_rl/weights``
-        (:mod:`jopat_rl.weights`; ``python -m jopat_rl.weights`` fetches them there). A missing or
-        malformed weight raises :class:`~jopat_rl.weights.MissingWeightsError` here, naming each one
+        (:mod:`jopat_rl.pretrained_weights`; ``python -m jopat_rl.pretrained_weights`` fetches them there). A missing or
+        malformed weight raises :class:`~jopat_rl.pretrained_weights.MissingWeightsError` here, naming each one
         with its layout and source, so a run stops before any data work. Weight-free stand-ins:
         :meth:`paper_architecture`.
         """
-        from jopat_rl.weights import check_weights, default_paths
+        from jopat_rl.pretrained_weights import check_weights, default_paths
 
         paths = {k: v for k, v in default_paths().items() if overrides.get(k) is None}
         if overrides.get("encoder_backbone", "resnet18") != "resnet18":

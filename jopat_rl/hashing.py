@@ -1,5 +1,5 @@
 """Content hashes for cache keys and weight manifests: one definition of "the same file" and "the same
-weights", shared by the track cache, the latent cache, the CoTracker3 adapter and ``jopat_rl.weights``.
+weights", shared by the track cache, the latent cache, the CoTracker3 adapter and ``jopat_rl.pretrained_weights``.
 
 Examples:
     >>> import torch

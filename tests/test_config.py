@@ -6,8 +6,8 @@ from jopat_rl.training import TrainConfig
 
 @pytest.fixture()
 def paper_weights(tmp_path, monkeypatch):
-    """Stand-in weights in the real layouts, in the default weights directory (tests/test_weights.py)."""
-    from test_weights import make_weights_dir
+    """Stand-in weights in the real layouts, in the default weights directory (tests/test_pretrained_weights.py)."""
+    from test_pretrained_weights import make_weights_dir
 
     monkeypatch.setenv("JOPAT_WEIGHTS", str(make_weights_dir(tmp_path / "weights")))
     return tmp_path / "weights"
@@ -42,7 +42,7 @@ def test_paper_preset_matches_hyperparameter_table(paper_weights):
 
 
 def test_paper_preset_needs_its_weights(tmp_path, monkeypatch):
-    from jopat_rl.weights import MissingWeightsError
+    from jopat_rl.pretrained_weights import MissingWeightsError
 
     monkeypatch.setenv("JOPAT_WEIGHTS", str(tmp_path))
     with pytest.raises(MissingWeightsError, match=r"\(sdxl_vae, resnet18\)"):

@@ -2,6 +2,7 @@
 proof that the built-in presets compute what they computed before the parts existed (parameter counts,
 initial weights, state-dict layout, per-step losses and samples)."""
 
+import copy
 import hashlib
 import json
 from pathlib import Path
@@ -246,6 +247,8 @@ def test_a_new_modality_trains_three_steps_and_samples():
     out = model.eval().predict(batch["pixels_history"][:2], generator=torch.Generator().manual_seed(0))
     assert out["proprio"].shape == (2, cfg.action_horizon, 6) and torch.isfinite(out["proprio"]).all()
     assert set(out) == {"action", "track", "proprio", "visibility"}
+    twin = copy.deepcopy(model)  # as the EMA copies a model: the parts follow their modules
+    assert twin.parts["proprio"].head is twin.proprio_head and twin.proprio_head is not model.proprio_head
     fast = model.predict(batch["pixels_history"][:2], generator=torch.Generator().manual_seed(0), fast=True)
     torch.testing.assert_close(fast["proprio"], out["proprio"], atol=1e-4, rtol=1e-4)
     with pytest.raises(KeyError, match="future_proprio"):

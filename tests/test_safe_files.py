@@ -20,8 +20,8 @@ from omegaconf import OmegaConf
 from jopat_rl import JOPATConfig
 from jopat_rl.checkpoint_io import UnsafeCheckpointError
 from jopat_rl.checkpoint_io import main as checkpoint_io_main
+from jopat_rl.model_directory import FrozenEncoderMismatch
 from jopat_rl.modules import JOPATWorldModel, make_jopat_policy
-from jopat_rl.pretrained import FrozenEncoderMismatch
 from jopat_rl.training import CheckpointManager, load_world_model
 from jopat_rl.training.checkpoint import init_from_checkpoint
 from jopat_rl.training.seeding import get_rng_state

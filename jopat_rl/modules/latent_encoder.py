@@ -2,7 +2,7 @@
 
 * :class:`SDXLVAELatentEncoder`: the paper's frozen SDXL VAE, diffusers' ``AutoencoderKL``
   loaded from a local diffusers folder (``config.json`` + ``diffusion_pytorch_model.safetensors``
-  of ``stabilityai/sdxl-vae``; never downloaded here, see :mod:`jopat_rl.weights`). What it does,
+  of ``stabilityai/sdxl-vae``; never downloaded here, see :mod:`jopat_rl.pretrained_weights`). What it does,
   and why:
 
   - inputs: uint8 frames (or floats in [0, 1]) mapped to **[-1, 1]**, the range the VAE was
@@ -103,7 +103,7 @@ class SDXLVAELatentEncoder(nn.Module):
         if not os.path.isdir(path):
             raise FileNotFoundError(f"latent_encoder_path {str(path)!r} is not a local diffusers folder "
                                     f"(config.json + diffusion_pytorch_model.safetensors of stabilityai/sdxl-vae; "
-                                    f"python -m jopat_rl.weights)")
+                                    f"python -m jopat_rl.pretrained_weights)")
         # safetensors only (no pickle); the dtype at load, as diffusers asks (not a later .to(dtype))
         self.vae = AutoencoderKL.from_pretrained(path, subfolder=subfolder, local_files_only=True,
                                                  use_safetensors=True, torch_dtype=dtype).eval()

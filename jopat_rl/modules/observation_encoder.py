@@ -44,7 +44,7 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 _RESNET18_LAYOUT = ("torchvision's ResNet-18 state_dict (resnet18-f37072fd.pth from "
-                    "torchvision.models.ResNet18_Weights.IMAGENET1K_V1; python -m jopat_rl.weights)")
+                    "torchvision.models.ResNet18_Weights.IMAGENET1K_V1; python -m jopat_rl.pretrained_weights)")
 
 
 def load_resnet18(weights_path: str | os.PathLike | None = None) -> nn.Module:

@@ -35,8 +35,8 @@ from jopat_rl.modules.modality import ModalityPart
 from jopat_rl.modules.normalizer import Normalizer
 from jopat_rl.modules.observation_encoder import ObservationEncoder
 from jopat_rl.modules.parts import default_parts
+from jopat_rl.pretrained_weights import check_weights
 from jopat_rl.validation import check_finite, check_shape
-from jopat_rl.weights import check_weights
 
 # State-dict prefix of the frozen target encoder: its weights live in their own folder, never in checkpoints.
 FROZEN_PREFIX = "target_encoder."
@@ -303,8 +303,8 @@ class JOPATWorldModel(nn.Module):
     def save_pretrained(self, directory: str | os.PathLike) -> None:
         """Write ``directory`` with ``config.json`` (the full config, and the frozen encoders' identity and
         checksum) and ``model.safetensors`` (trainable weights and normaliser statistics); nothing pickled,
-        the frozen target encoder not copied, the folder published atomically (:mod:`jopat_rl.pretrained`)."""
-        from jopat_rl.pretrained import write_pretrained
+        the frozen target encoder not copied, the folder published atomically (:mod:`jopat_rl.model_directory`)."""
+        from jopat_rl.model_directory import write_pretrained
 
         write_pretrained(self, directory, self.trainable_state_dict())
 
@@ -315,7 +315,7 @@ class JOPATWorldModel(nn.Module):
         checksum differs from the recorded one, a truncated or changed weights file, or weights that do not
         match the config are refused before anything is loaded."""
         from jopat_rl.checkpoint_io import load_state_strictly
-        from jopat_rl.pretrained import check_frozen, read_pretrained
+        from jopat_rl.model_directory import check_frozen, read_pretrained
 
         saved = read_pretrained(directory)
         cfg = JOPATConfig.from_dict({**saved["config"], **config_overrides})

@@ -207,7 +207,7 @@ def read_init_source(path: str | os.PathLike) -> dict:
     """The payload of a training checkpoint or ``save`` file, or ``{"config", "state_dict", "frozen"}`` of a
     ``save_pretrained`` directory: what :func:`init_from_checkpoint` reads."""
     if Path(path).is_dir():
-        from jopat_rl.pretrained import read_pretrained
+        from jopat_rl.model_directory import read_pretrained
 
         return read_pretrained(path)
     return read_checkpoint(path)
@@ -262,7 +262,7 @@ def init_from_checkpoint(model: nn.Module, path: str | os.PathLike, *, reinit=()
     where = f"init_from={path}"
     payload = read_init_source(path)
     if payload.get("frozen"):  # a save_pretrained directory: its latents must be the model's
-        from jopat_rl.pretrained import check_frozen
+        from jopat_rl.model_directory import check_frozen
 
         check_frozen(payload["frozen"], base, where)
     if "state_dict" in payload and "model" not in payload:  # JOPATWorldModel.save format

@@ -12,7 +12,7 @@ from jopat_rl.training.schedules import SCHEDULES
 from jopat_rl.training.speed import ADAMW_IMPLS, PRECISIONS
 
 # model.preset: a JOPATConfig classmethod. "paper" is the paper's model with its pretrained encoders
-# (checked here, before any data work: jopat_rl/weights.py); "paper_architecture" the same shapes
+# (checked here, before any data work: jopat_rl/pretrained_weights.py); "paper_architecture" the same shapes
 # with weight-free stand-ins; "tiny" the CPU model.
 PRESETS = ("tiny", "paper", "paper_architecture")
 
@@ -34,7 +34,7 @@ def check_common(c) -> None:
 
 def check_model(c):
     """The recipe's ``JOPATConfig`` from ``model.*`` (None after recording the problems), with its
-    pretrained weights checked (:func:`jopat_rl.weights.check_weights`): every recipe that builds a
+    pretrained weights checked (:func:`jopat_rl.pretrained_weights.check_weights`): every recipe that builds a
     model calls this first, so a missing weight stops it before any data or training work."""
     from omegaconf import OmegaConf
 
@@ -63,7 +63,7 @@ def check_model(c):
         if k in ("depth", "hidden_dim", "num_heads", "action_dim", "image_size") and isinstance(v, int) and v < 1:
             c.add(f"model.{k}: expected an integer >= 1, got {v!r}")
             return None
-    from jopat_rl.weights import MissingWeightsError, check_weights
+    from jopat_rl.pretrained_weights import MissingWeightsError, check_weights
 
     try:
         model_cfg = getattr(JOPATConfig, preset)(**overrides)  # paper() checks its weights itself

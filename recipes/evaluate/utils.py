@@ -52,14 +52,14 @@ def make_model(cfg):
     """The checkpoint's model on the recipe's ``device``; a user-given ``model.action_dim`` that differs from the
     checkpoint's is refused, and a missing pretrained weight (the paper preset's SDXL VAE / ResNet-18) is named
     before any env work."""
+    from jopat_rl.pretrained_weights import MissingWeightsError
     from jopat_rl.training import load_world_model
-    from jopat_rl.weights import MissingWeightsError
     from recipes.common.recipe_config import RecipeConfigError
     from recipes.common.stages import stage_device
 
     # model.latent_encoder_path / model.encoder_weights (null: the paths the checkpoint recorded)
     paths = {k: (cfg.get("model") or {}).get(k, None) for k in ("latent_encoder_path", "encoder_weights")}
-    try:  # the model checks its pretrained weights before loading any (jopat_rl.weights.check_weights)
+    try:  # the model checks its pretrained weights before loading any (jopat_rl.pretrained_weights.check_weights)
         model = load_world_model(cfg.checkpoint, use_ema=bool(cfg.use_ema),
                                  **{k: v for k, v in paths.items() if v is not None}).to(stage_device(cfg))
     except MissingWeightsError as err:

@@ -4,7 +4,7 @@
 #       init_from=runs/pretrain_libero90/model_ema.pt data.root=/data/libero_10_lerobot
 # From a checkpoint of another robot (DROID): add init_from_reinit=[action] (re-initialises only the action
 # layers; docs/recipes.md). A checkpoint without task conditioning gets a fresh task embedding.
-# Weights: as in recipes/pretrain/paper_libero90.yaml (python -m jopat_rl.weights, or the two paths).
+# Weights: as in recipes/pretrain/paper_libero90.yaml (python -m jopat_rl.pretrained_weights, or the two paths).
 # then: python -m recipes.evaluate.main --config-name=libero checkpoint=runs/finetune_libero/model_ema.pt
 defaults:
   - config
@@ -14,7 +14,7 @@ device: auto                  # each torchrun process on its GPU (cuda:LOCAL_RAN
 work_dir: /data/jopat_cache
 init_from: ???
 model:
-  preset: paper               # the real encoders (SDXL VAE, ImageNet ResNet-18): jopat_rl/weights.py
+  preset: paper               # the real encoders (SDXL VAE, ImageNet ResNet-18): jopat_rl/pretrained_weights.py
   latent_encoder_path: null   # null: $JOPAT_WEIGHTS/sdxl-vae
   encoder_weights: null       # null: $JOPAT_WEIGHTS/resnet18-f37072fd.pth
 data:

@@ -1,7 +1,7 @@
 # Paper-scale pretraining on a folder of action-free videos (DROID, or any video folder) for the
 # SO-101 experiments (GPU work): same optimisation as paper_libero90.yaml.
 #   torchrun --nproc_per_node=8 -m recipes.pretrain.main --config-name=paper_droid_so101 \
-#       data.folder=/data/droid_mp4     # weights: as in paper_libero90.yaml (python -m jopat_rl.weights)
+#       data.folder=/data/droid_mp4     # weights: as in paper_libero90.yaml (python -m jopat_rl.pretrained_weights)
 defaults:
   - paper_libero90
   - _self_

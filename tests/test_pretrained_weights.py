@@ -1,5 +1,5 @@
 """The paper's pretrained encoders: the missing-weight error, the loaders on the real file layouts,
-the ``python -m jopat_rl.weights`` report and manifest, and the paper-scale recipes end to end.
+the ``python -m jopat_rl.pretrained_weights`` report and manifest, and the paper-scale recipes end to end.
 
 The weights are stand-ins made here in the real layouts (no network, no download): a small random
 ``AutoencoderKL`` saved with ``save_pretrained`` with SDXL's config keys (``scaling_factor`` 0.13025,
@@ -19,7 +19,7 @@ import torch
 import torchvision
 
 from jopat_rl import JOPATConfig
-from jopat_rl.weights import RESNET18_FILENAME, SDXL_VAE_DIRNAME, MissingWeightsError, main, weight_problems
+from jopat_rl.pretrained_weights import RESNET18_FILENAME, SDXL_VAE_DIRNAME, MissingWeightsError, main, weight_problems
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -47,7 +47,7 @@ def make_resnet18_file(path, seed=0) -> Path:
 
 
 def make_weights_dir(root) -> Path:
-    """Both stand-in weights where ``python -m jopat_rl.weights`` puts the real ones."""
+    """Both stand-in weights where ``python -m jopat_rl.pretrained_weights`` puts the real ones."""
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     make_sdxl_layout_vae(root / SDXL_VAE_DIRNAME)
@@ -68,7 +68,7 @@ def test_paper_without_weights_names_each_missing_weight(tmp_path, monkeypatch):
     msg = str(err.value)
     assert err.value.missing == ["sdxl_vae", "resnet18"]
     for needle in ("stabilityai/sdxl-vae", "config.json", "diffusion_pytorch_model.safetensors",
-                   "ResNet18_Weights.IMAGENET1K_V1", "resnet18-f37072fd.pth", "python -m jopat_rl.weights",
+                   "ResNet18_Weights.IMAGENET1K_V1", "resnet18-f37072fd.pth", "python -m jopat_rl.pretrained_weights",
                    str(tmp_path / "none" / "sdxl-vae"), str(tmp_path / "none" / "resnet18-f37072fd.pth"),
                    "paper_architecture"):
         assert needle in msg, needle
@@ -201,7 +201,7 @@ def test_resnet18_wrong_file_gives_a_clear_error(tmp_path):
         load_resnet18(tmp_path / "missing.pth")
 
 
-# ----------------------------------------------------------------------------- python -m jopat_rl.weights
+# ----------------------------------------------------------------------------- python -m jopat_rl.pretrained_weights
 def test_weights_command_offline_reports_what_is_missing(tmp_path, weights_root, capsys):
     assert main(["--dir", str(tmp_path), "--offline"]) == 1
     err = capsys.readouterr().err
@@ -216,7 +216,7 @@ def test_weights_command_offline_reports_what_is_missing(tmp_path, weights_root,
     assert "- resnet18" in err and "- sdxl_vae" not in err
     # the module entry point, as a user runs it (HF_HUB_OFFLINE: no download is tried)
     empty = tmp_path / "empty"
-    proc = subprocess.run([sys.executable, "-m", "jopat_rl.weights", "--dir", str(empty)], capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", "jopat_rl.pretrained_weights", "--dir", str(empty)], capture_output=True,
                           text=True, cwd=ROOT, env={"PATH": "/usr/bin:/bin", "PYTHONPATH": str(ROOT), "HF_HUB_OFFLINE": "1"})
     assert proc.returncode == 1 and "stabilityai/sdxl-vae" in proc.stderr, proc.stderr
 
@@ -340,3 +340,21 @@ def test_paper_recipes_run_two_steps_end_to_end_on_the_cpu(tmp_path, monkeypatch
     with capsys.disabled():
         print(f"\npaper-scale recipes on the CPU: pretrain {t1 - t0:.0f} s, finetune {t2 - t1:.0f} s, "
               f"evaluate {t3 - t2:.0f} s")
+
+
+def test_one_paper_build_reads_the_weight_files_once(weights_root, monkeypatch):
+    """paper(), the recipes' up-front check and the model that loads the weights share one check per config."""
+    import jopat_rl.pretrained_weights as pw
+
+    monkeypatch.setenv("JOPAT_WEIGHTS", str(weights_root))
+    calls = []
+    real = pw.weight_problems
+    monkeypatch.setattr(pw, "weight_problems", lambda cfg: calls.append(cfg) or real(cfg))
+    cfg = JOPATConfig.paper()
+    pw.check_weights(cfg)
+    pw.check_weights(cfg)
+    assert len(calls) == 1
+    other = cfg.replace(latent_encoder_path=str(weights_root / "elsewhere"))  # another config: checked again
+    with pytest.raises(MissingWeightsError, match="sdxl_vae"):
+        pw.check_weights(other)
+    assert len(calls) == 2

@@ -15,27 +15,28 @@ ResNet-18          torchvision's ``state_dict`` file            torchvision
 
 Paths: the config fields ``latent_encoder_path`` and ``encoder_weights``. ``paper()`` fills the
 ones not given with the default weights directory, ``$JOPAT_WEIGHTS`` or else
-``~/.cache/jopat_rl/weights`` (:func:`weights_dir`), so that after ``python -m jopat_rl.weights``
+``~/.cache/jopat_rl/weights`` (:func:`weights_dir`), so that after ``python -m jopat_rl.pretrained_weights``
 nothing needs to be passed.
 
 :func:`check_weights` names *every* missing or malformed weight at once, with its layout and
 source. ``paper()``, the recipes' up-front checks (``recipes/common/checks.py``) and
 ``JOPATWorldModel.__init__`` call it, so a missing file stops a run before any data or training
-work. It reads only ``config.json`` (cheap); the weights themselves are read, and their shapes
-checked, by the loaders (:class:`~jopat_rl.modules.latent_encoder.SDXLVAELatentEncoder`,
+work; the files are read once per config (a config that passed is marked). It reads only
+``config.json`` (cheap); the weights themselves are read, and their shapes checked, by the loaders
+(:class:`~jopat_rl.modules.latent_encoder.SDXLVAELatentEncoder`,
 :func:`~jopat_rl.modules.observation_encoder.load_resnet18`).
 
-``python -m jopat_rl.weights [--dir DIR] [--offline]``: with a network it fetches whatever is
+``python -m jopat_rl.pretrained_weights [--dir DIR] [--offline]``: with a network it fetches whatever is
 missing (``huggingface_hub.snapshot_download`` and torchvision's own download) and writes the
 sha256 of every file into ``DIR/manifest.json``; offline (``--offline``, ``HF_HUB_OFFLINE=1``, or a
 failed download) it prints what is missing and where to put it, and exits 1. The fetch code path
 is real but untested: the development machine has no network. The offline report and the
-manifest are tested (tests/test_weights.py).
+manifest are tested (tests/test_pretrained_weights.py).
 
 Examples:
     >>> import tempfile
     >>> from jopat_rl import JOPATConfig
-    >>> from jopat_rl.weights import MissingWeightsError, check_weights
+    >>> from jopat_rl.pretrained_weights import MissingWeightsError, check_weights
     >>> empty = tempfile.mkdtemp()
     >>> cfg = JOPATConfig.paper_architecture(latent_encoder="sdxl_vae", latent_encoder_path=empty)
     >>> try:
@@ -189,16 +190,33 @@ def _report(problems: dict[str, str], root: Path | None = None) -> str:
     return "\n".join(lines)
 
 
+_CHECKED = "_pretrained_weights_checked"  # set on a config whose weights passed, with the fields checked
+
+
+def _weight_fields(cfg: JOPATConfig) -> tuple:
+    return (cfg.latent_encoder, cfg.latent_encoder_path, cfg.encoder_backbone, cfg.encoder_weights, cfg.variant,
+            cfg.latent_channels, cfg.latent_downsample, cfg.image_size)
+
+
 def check_weights(cfg: JOPATConfig) -> None:
     """Raise :class:`MissingWeightsError` naming every pretrained weight ``cfg`` needs that is missing
-    or malformed, with its expected layout and source. Call it before any data or training work."""
+    or malformed, with its expected layout and source. Call it before any data or training work.
+
+    A config whose weights passed is marked (for the fields read here), so the callers along one
+    build (:meth:`JOPATConfig.paper`, the recipes' up-front checks, the model that loads the weights)
+    read the files once."""
+    fields = _weight_fields(cfg)
+    if cfg.__dict__.get(_CHECKED) == fields:
+        return
     problems = weight_problems(cfg)
     if problems:
         raise MissingWeightsError(
             f"the model needs pretrained weights that are not there ({', '.join(problems)}):\n{_report(problems)}\n"
-            f"Fetch them on a machine with a network with `python -m jopat_rl.weights` (into ${WEIGHTS_ENV} or "
-            f"{DEFAULT_WEIGHTS_DIR}), copy them to the paths above, or use JOPATConfig.paper_architecture() "
-            f"(weight-free stand-ins: pooled-pixel latents, random ResNet-18).", list(problems))
+            f"Fetch them on a machine with a network with `python -m jopat_rl.pretrained_weights` (into "
+            f"${WEIGHTS_ENV} or {DEFAULT_WEIGHTS_DIR}), copy them to the paths above, or use "
+            f"JOPATConfig.paper_architecture() (weight-free stand-ins: pooled-pixel latents, random ResNet-18).",
+            list(problems))
+    cfg.__dict__[_CHECKED] = fields
 
 
 def _present(root: Path) -> dict[str, bool]:
@@ -269,7 +287,7 @@ def _offline() -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m jopat_rl.weights", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m jopat_rl.pretrained_weights", description=__doc__.split("\n\n")[0])
     p.add_argument("--dir", default=None, help=f"weights directory (default ${WEIGHTS_ENV} or {DEFAULT_WEIGHTS_DIR})")
     p.add_argument("--offline", action="store_true", help="download nothing: report what is missing")
     args = p.parse_args(argv)
@@ -285,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
         problems = {n: f"not found under {root}" for n in missing}
         print(f"missing pretrained weights in {root}:\n{_report(problems, root)}\n"
               f"Put them at the default paths above (or set ${WEIGHTS_ENV} to a folder holding them), "
-              f"then run `python -m jopat_rl.weights --dir {root}` again to record their checksums.", file=sys.stderr)
+              f"then run `python -m jopat_rl.pretrained_weights --dir {root}` again to record their checksums.", file=sys.stderr)
         return 1
     st = status(root)  # against the manifest written before: a changed file is reported, not re-recorded
     for name, s in st.items():
