@@ -176,7 +176,7 @@ def config_mismatch(saved: dict | None, current: dict) -> dict[str, tuple]:
         return {}
     fields = (set(saved) | set(current)) - NON_ARCHITECTURAL_FIELDS
     norm = lambda v: tuple(v) if isinstance(v, list) else v  # noqa: E731
-    # a field added after the checkpoint was written (e.g. num_views) has its default there, as from_dict gives
+    # a field the saved config lacks takes its default, as JOPATConfig.from_dict gives it
     saved = {**{f: d for f, d in _FIELD_DEFAULTS.items() if f not in saved}, **saved}
     return {f: (saved.get(f), current.get(f)) for f in sorted(fields) if norm(saved.get(f)) != norm(current.get(f))}
 

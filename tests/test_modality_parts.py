@@ -374,3 +374,15 @@ def test_variants_are_the_presets_of_parts():
     assert set(ABLATIONS) < set(VARIANTS) == set(VARIANT_PARTS)
     for v in VARIANTS:
         assert tuple(JOPATWorldModel(JOPATConfig.tiny(variant=v, depth=1)).parts) == VARIANT_PARTS[v]
+
+
+@pytest.mark.parametrize(
+    "module",
+    ["modality", "parts", "world_model", "joint_dit", "track_patchifier", "latent_encoder", "fast_sampling"],
+)
+def test_docstring_examples_run(module):
+    import doctest
+    import importlib
+
+    res = doctest.testmod(importlib.import_module(f"jopat_rl.modules.{module}"))
+    assert res.attempted > 0 and res.failed == 0
