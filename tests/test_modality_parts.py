@@ -378,11 +378,12 @@ def test_variants_are_the_presets_of_parts():
 
 @pytest.mark.parametrize(
     "module",
-    ["modality", "parts", "world_model", "joint_dit", "track_patchifier", "latent_encoder", "fast_sampling"],
+    [f"jopat_rl.modules.{m}" for m in ("modality", "parts", "world_model", "joint_dit", "track_patchifier",
+                                       "latent_encoder", "fast_sampling")] + ["jopat_rl.objectives.jopat_loss"],
 )
 def test_docstring_examples_run(module):
     import doctest
     import importlib
 
-    res = doctest.testmod(importlib.import_module(f"jopat_rl.modules.{module}"))
+    res = doctest.testmod(importlib.import_module(module))
     assert res.attempted > 0 and res.failed == 0

@@ -43,6 +43,8 @@ Examples:
     >>> sorted(k for k in out.keys() if k.startswith("loss_"))
     ['loss_action', 'loss_latent', 'loss_track', 'loss_visibility']
     >>> total = sum(v for k, v in out.items() if k.startswith("loss_"))
+    >>> JOPATLoss(loss.world_model, lambda_track=0.5).loss_weights  # coefficients as arguments, TorchRL style
+    {'action': 1.0, 'latent': 1.0, 'track': 0.5, 'visibility': 1.0}
 """
 
 from __future__ import annotations
