@@ -1,6 +1,6 @@
 """Content hashes and JSON values for cache keys and weight manifests: one definition of "the same file",
 "the same weights" and "a key field", shared by the track cache, the latent cache, the trackers' cache
-keys, the CoTracker3 adapter and ``jopat_rl.weights``.
+keys, the CoTracker3 adapter and ``jopat_rl.pretrained_weights``.
 
 Examples:
     >>> import torch

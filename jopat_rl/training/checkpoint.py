@@ -156,7 +156,7 @@ def load_world_model(path: str | os.PathLike, use_ema: bool = True, **config_ove
     if missing:
         raise ValueError(f"{path}: not a JOPAT checkpoint: keys {missing} are missing (found {sorted(payload)[:8]}); "
                          f"expected a file written by jopat_rl.training.train or JOPATWorldModel.save")
-    cfg = JOPATConfig.from_dict({**payload["config"], **config_overrides}, legacy=True)
+    cfg = JOPATConfig.from_dict({**payload["config"], **config_overrides})
     model = JOPATWorldModel(cfg)
     state = payload["ema"]["state"] if use_ema and payload.get("ema") else payload["model"]
     _load_model_state(model, state, str(path))
@@ -203,7 +203,7 @@ def read_init_source(path: str | os.PathLike) -> dict:
     """The payload of a training checkpoint or ``save`` file, or ``{"config", "state_dict", "frozen"}`` of a
     ``save_pretrained`` directory: what :func:`init_from_checkpoint` reads."""
     if Path(path).is_dir():
-        from jopat_rl.pretrained import read_pretrained
+        from jopat_rl.model_directory import read_pretrained
 
         return read_pretrained(path)
     return read_checkpoint(path)
@@ -258,7 +258,7 @@ def init_from_checkpoint(model: nn.Module, path: str | os.PathLike, *, reinit=()
     where = f"init_from={path}"
     payload = read_init_source(path)
     if payload.get("frozen"):  # a save_pretrained directory: its latents must be the model's
-        from jopat_rl.pretrained import check_frozen
+        from jopat_rl.model_directory import check_frozen
 
         check_frozen(payload["frozen"], base, where)
     if "state_dict" in payload and "model" not in payload:  # JOPATWorldModel.save format

@@ -1,4 +1,4 @@
-# The paper preset with its pretrained encoders (jopat_rl/weights.py: python -m jopat_rl.weights).
+# The paper preset with its pretrained encoders (jopat_rl/pretrained_weights.py: python -m jopat_rl.pretrained_weights).
 defaults:
   - tiny
   - _self_
