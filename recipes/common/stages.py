@@ -214,11 +214,9 @@ def make_finetune_model(cfg, data, init_from=None, dist_info: DistInfo = DistInf
 
 
 def make_loss(cfg, model):
-    """The training objective: :class:`~jopat_rl.objectives.JOPATLoss` over ``model``.
-
-    The one place the recipes build their loss: the loss coefficients (``lambda_action``, ...) are passed
-    here once ``JOPATLoss`` takes them as constructor arguments; until then it reads them from
-    ``model.cfg``, as it always did."""
+    """The training objective: :class:`~jopat_rl.objectives.JOPATLoss` over ``model``, its coefficients
+    (``lambda_action=``, ``lambda_latent=``, ``lambda_track=``, ``lambda_visibility=``) left at their
+    defaults, the parts' loss weights, which the recipes set through ``model.lambda_*``."""
     from jopat_rl.objectives import JOPATLoss
 
     return JOPATLoss(model)
