@@ -61,17 +61,15 @@ def test_ood_eval_config_is_the_argparse_one_plus_run_dir_and_select():
     assert now == before
 
 
-def test_ood_eval_argparse_flags_become_hydra_overrides():
-    """The documented argparse command lines give the run the argparse recipe made of them."""
-    from recipes.ood_eval.main import legacy_overrides, plan
+def test_ood_eval_hydra_overrides_give_the_argparse_recipe_run():
+    """The overrides docs/recipes.md shows give the run the argparse recipe made of its flags."""
+    from recipes.ood_eval.main import plan
 
-    argv = ["--config", str(ROOT / "recipes/ood_eval/config.yaml"), "--out", "runs/o", "--tasks", "reach-v3",
-            "push-v3", "--episodes", "5", "--seeds", "100", "101", "--max-steps", "16", "--variants", "clean",
-            "occluder", "blur=camera_jitter", "--policies", "jopat=runs/qs/finetune/ckpt_00000003.pt", "expert=expert"]
-    overrides = legacy_overrides(argv)
-    assert overrides[:2] == [f"--config-path={ROOT / 'recipes/ood_eval'}", "--config-name=config"]
+    overrides = ["run_dir=runs/o", "tasks=[reach-v3,push-v3]", "episodes=5", "seeds=[100,101]", "max_steps=16",
+                 "select=[clean,occluder,blur]", "++variants.blur=camera_jitter", "~policies",
+                 "+policies={jopat:'runs/qs/finetune/ckpt_00000003.pt',expert:expert}"]
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "ood_eval"), version_base=None):
-        cfg = compose(config_name="config", overrides=overrides[2:])
+        cfg = compose(config_name="config", overrides=overrides)
     assert cfg.run_dir == "runs/o"
     before = next(c for c in BEFORE["cases"] if c["recipe"] == "ood_eval")["resolved"]
     expected = {**before, "tasks": ["reach-v3", "push-v3"], "episodes": 5, "seeds": [100, 101], "max_steps": 16,

@@ -78,9 +78,8 @@ def test_ood_eval_recipe_on_the_quickstart_training_checkpoint(quickstart_run):
     tmp, _ = quickstart_run
     ckpt = sorted((tmp / "run" / "finetune" / "checkpoints").glob("ckpt_*.pt"))[-1]
     out = tmp / "ood"
-    overrides = main.legacy_overrides(["--out", str(out), "--tasks", "button-press-topdown-v3", "--episodes", "1",
-                                       "--max-steps", "16", "--variants", "clean", "occluder", "camera_jitter",
-                                       "--policies", f"jopat={ckpt}", "expert=expert"])
+    overrides = [f"run_dir={out}", "tasks=[button-press-topdown-v3]", "episodes=1", "max_steps=16",
+                 "select=[clean,occluder,camera_jitter]", "~policies", f"+policies={{jopat:'{ckpt}',expert:expert}}"]
     results = main.run(_cfg("ood_eval", overrides, name="config"))
     assert set(results) == {"jopat", "expert"}
     for policy in results.values():

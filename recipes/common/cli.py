@@ -31,14 +31,10 @@ def run_or_exit(fn, cfg):
         sys.exit(2)
 
 
-def main(run, recipe_file: str, config_name: str = "config", translate=None) -> None:
-    """Run ``run(cfg)`` on the Hydra config of the recipe whose ``main.py`` is ``recipe_file``.
-
-    ``translate(args) -> args`` rewrites the command line first (``recipes/ood_eval``: its argparse flags)."""
+def main(run, recipe_file: str, config_name: str = "config") -> None:
+    """Run ``run(cfg)`` on the Hydra config of the recipe whose ``main.py`` is ``recipe_file``."""
     import hydra
 
-    if translate is not None:
-        sys.argv[1:] = translate(sys.argv[1:])
     translate_argv()
     config_dir = Path(recipe_file).resolve().parent
     if not any(a.startswith("hydra.job.name=") for a in sys.argv):

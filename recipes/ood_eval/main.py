@@ -3,11 +3,6 @@
     python -m recipes.ood_eval.main run_dir=runs/ood_eval
     python -m recipes.ood_eval.main +policies.jopat=runs/train/model.pt episodes=10 select=[clean,occluder]
 
-The flags of the argparse version still work and become these overrides (:func:`legacy_overrides`)::
-
-    python -m recipes.ood_eval.main --config recipes/ood_eval/config.yaml --out runs/ood_eval
-    python -m recipes.ood_eval.main --policies jopat=runs/train/model.pt expert=expert --episodes 10
-
 Every (policy, variant, task, seed) runs through :func:`jopat_rl.evaluation.evaluate` on
 ``make_metaworld_env(..., perturbations=parse_perturbations(spec))`` (or, with ``env: libero``,
 :func:`jopat_rl.envs.perturbations.libero.make_libero_ood_env`). Simulator faults end their
@@ -34,50 +29,6 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from recipes.common import cli  # noqa: E402
-
-# the argparse flags of the first version of this recipe -> the Hydra key they set
-_LIST_FLAGS = {"--tasks": "tasks", "--seeds": "seeds", "--variants": "select", "--policies": "policies"}
-_VALUE_FLAGS = {"--out": "run_dir", "--episodes": "episodes", "--max-steps": "max_steps"}
-
-
-def legacy_overrides(argv: list[str]) -> list[str]:
-    """``argv`` with the argparse flags (``--out DIR``, ``--tasks A B``, ``--episodes N``, ``--seeds 1 2``,
-    ``--max-steps N``, ``--variants NAME|NAME=SPEC ...``, ``--policies NAME=SPEC ...``, ``--config FILE``)
-    rewritten as Hydra overrides; everything else is kept as it is. A list flag takes the words up to the
-    next ``--`` flag.
-
-    Examples:
-        >>> legacy_overrides(["--out", "runs/x", "--seeds", "100", "101", "--variants", "clean", "blur=occluder"])
-        ['run_dir=runs/x', 'seeds=[100,101]', 'select=[clean,blur]', '++variants.blur=occluder']
-        >>> legacy_overrides(["--policies", "jopat=runs/m.pt", "expert=expert"])
-        ['~policies', "+policies={jopat:'runs/m.pt',expert:'expert'}"]
-    """
-    options, out, i = [], [], 0
-    while i < len(argv):
-        flag, j = argv[i], i + 1
-        if flag in _VALUE_FLAGS or flag == "--config":
-            j = i + 2
-        elif flag in _LIST_FLAGS:
-            while j < len(argv) and not argv[j].startswith("--"):
-                j += 1
-        values = argv[i + 1:j]
-        if flag == "--config":
-            path = Path(values[0]).resolve()
-            options += [f"--config-path={path.parent}", f"--config-name={path.stem}"]
-        elif flag in _VALUE_FLAGS:
-            out.append(f"{_VALUE_FLAGS[flag]}={values[0]}")
-        elif flag == "--policies":
-            pairs = [v.split("=", 1) for v in values]
-            out += ["~policies", "+policies={" + ",".join(f"{k}:'{s}'" for k, s in pairs) + "}"]
-        elif flag == "--variants":
-            out.append(f"select=[{','.join(v.split('=', 1)[0] for v in values)}]")
-            out += [f"++variants.{v.split('=', 1)[0]}={v.split('=', 1)[1]}" for v in values if "=" in v]
-        elif flag in _LIST_FLAGS:
-            out.append(f"{_LIST_FLAGS[flag]}=[{','.join(values)}]")
-        else:
-            (options if flag.startswith("-") else out).append(flag)
-        i = j
-    return options + out  # Hydra's parser takes its options first and one run of overrides
 
 
 def load_policy(spec: str, tasks: list[str], device: str = "auto"):
@@ -212,4 +163,4 @@ def run(cfg) -> dict:
 
 
 if __name__ == "__main__":
-    cli.main(run, __file__, translate=legacy_overrides)
+    cli.main(run, __file__)
