@@ -51,6 +51,35 @@ def check_finite(key: str, x: torch.Tensor, valid: torch.Tensor | None = None) -
         raise ValueError(f"key {key!r}: {bad} of {x.numel()} values are NaN or inf (shape {list(x.shape)})")
 
 
+def check_range(key: str, x: torch.Tensor, lo: float, hi: float, meaning: str = "") -> None:
+    """Raise ``ValueError`` naming ``key`` unless every value of ``x`` is finite and in ``[lo, hi]``.
+
+    One pass and one host sync cover both (NaN fails every comparison); the message, computed only
+    on failure, says whether values are NaN/inf or out of range, with the range expected and found.
+    """
+    if not x.numel() or bool(((x >= lo) & (x <= hi)).all()):
+        return
+    check_finite(key, x)
+    found = f"[{x.min().item():.6g}, {x.max().item():.6g}]"
+    raise ValueError(f"key {key!r}: expected values in [{lo:g}, {hi:g}]{meaning}, got values in {found} "
+                     f"(shape {list(x.shape)}, dtype {x.dtype})")
+
+
+def check_index(key: str, x: torch.Tensor, batch: int) -> None:
+    """Raise unless ``x`` is an integer tensor of ``batch`` indices (``[B]``, or ``[B, 1]``).
+
+    A float index would be truncated by ``.long()``, and a wrong count fail deep inside a reshape.
+    The range is checked where the number of entries is known (the task encoder).
+    """
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"key {key!r}: expected an integer tensor of shape [{batch}], got {type(x).__name__}")
+    if x.dtype == torch.bool or x.is_floating_point() or x.is_complex():
+        raise TypeError(f"key {key!r}: expected an integer (torch.long) index of shape [{batch}], got dtype "
+                        f"{x.dtype}; a float index would be truncated")
+    if x.numel() != batch:
+        raise ValueError(f"key {key!r}: expected one index per sample, shape [{batch}], got {list(x.shape)}")
+
+
 def check_probability(key: str, x: torch.Tensor) -> None:
     """Raise ``ValueError`` naming ``key`` unless ``x`` is boolean or every value lies in [0, 1].
 
@@ -76,4 +105,4 @@ def require(td, key, hint: str = ""):
     return value
 
 
-__all__ = ["check_shape", "check_uint8", "check_finite", "require"]
+__all__ = ["check_shape", "check_uint8", "check_finite", "check_range", "check_index", "check_probability", "require"]

@@ -31,6 +31,9 @@ def check_local_lerobot_root(root: str | os.PathLike, repo_id: str = "?") -> Pat
     downloaded yet" and goes to the Hugging Face Hub (and creates ``root/meta`` on the way), which
     breaks the promise that a local dataset never touches the network.
     """
+    if not isinstance(root, (str, os.PathLike)):
+        raise TypeError(f"data.root (repo_id {repo_id!r}): expected the path of a local LeRobot v3 dataset folder, "
+                        f"got {root!r}")
     root = Path(root).expanduser()
     what = (f"a LeRobot v3 dataset folder (meta/info.json, meta/episodes/*.parquet, data/*/*.parquet); "
             f"write one with LeRobotDataset.create(...) or download it yourself, e.g. "

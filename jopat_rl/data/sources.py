@@ -23,6 +23,8 @@ Example (a folder with one mp4)::
 """
 from __future__ import annotations
 
+import math
+import numbers
 import os
 from pathlib import Path
 from typing import Sequence
@@ -44,8 +46,9 @@ class VideoFolderSource(EpisodeSource):
 
     Args:
         folder: directory with videos.
-        size: ``(W, H)`` output size (default: native).
-        fps: target frame rate (default: native).
+        size: ``(W, H)`` output size, two positive integers (``None``: native).
+        fps: target frame rate, finite and > 0, at most each video's own rate (resampling keeps the
+            nearest source frame, so a higher rate would only repeat frames); ``None``: native.
         pattern: glob for the files.
     """
 
@@ -55,7 +58,7 @@ class VideoFolderSource(EpisodeSource):
         self.files = sorted(self.folder.glob(pattern))
         if not self.files:
             raise FileNotFoundError(f"{self.folder}: no files match {pattern!r}")
-        self.size, self.fps = size, fps
+        self.size, self.fps = _check_size(size), _check_fps(fps)
         self.description = f"the video folder {self.folder}"
 
     def episode_ids(self) -> list[int]:
@@ -65,6 +68,11 @@ class VideoFolderSource(EpisodeSource):
         return len(self.files)
 
     def load(self, episode_id: int) -> Episode:
+        if self.fps is not None:
+            native = _native_fps(self.files[episode_id])
+            if native is not None and self.fps > native * (1 + 1e-6):
+                raise ValueError(f"VideoFolderSource fps={self.fps:g} is above the video's own rate {native:g} fps "
+                                 f"({self.files[episode_id]}): the frames would only repeat; pass fps <= {native:g}")
         try:
             frames, fps = decode_video(self.files[episode_id], fps=self.fps, size=self.size)
         except CorruptVideoError as err:
@@ -72,6 +80,40 @@ class VideoFolderSource(EpisodeSource):
         data = TensorDict({K.PIXELS: frames}, [frames.shape[0]])
         validate_episode(data, f"episode {episode_id} ({self.files[episode_id]})")
         return Episode(episode_id, data, fps, self.files[episode_id].name)
+
+
+def _check_fps(fps):
+    """``fps`` as a float, or None; 0, negative, NaN or inf rates give 1, 0 or endless frames."""
+    if fps is None:
+        return None
+    if isinstance(fps, bool) or not isinstance(fps, numbers.Real) or not math.isfinite(fps) or fps <= 0:
+        raise ValueError(f"VideoFolderSource fps: expected None (the video's own rate) or a finite rate > 0, "
+                         f"got {fps!r}")
+    return float(fps)
+
+
+def _check_size(size):
+    """``size`` as ``(W, H)`` positive ints, or None; ``(0, 0)`` would fail inside OpenCV's resize."""
+    if size is None:
+        return None
+    ok = (isinstance(size, Sequence) and len(size) == 2
+          and all(isinstance(v, numbers.Integral) and not isinstance(v, bool) and v > 0 for v in size))
+    if not ok:
+        raise ValueError(f"VideoFolderSource size: expected None (native) or (W, H), two integers > 0, got {size!r}")
+    return tuple(int(v) for v in size)
+
+
+def _native_fps(path) -> float | None:
+    """The video's declared average frame rate (None when the container does not say); a corrupt
+    file is left to :func:`decode_video`, which names it."""
+    import av
+
+    try:
+        with av.open(str(path)) as c:
+            rate = c.streams.video[0].average_rate if c.streams.video else None
+    except av.error.FFmpegError:
+        return None
+    return float(rate) if rate else None
 
 
 class EpisodeListSource(EpisodeSource):

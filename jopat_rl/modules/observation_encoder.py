@@ -37,7 +37,7 @@ from torch import nn
 
 from jopat_rl.config import JOPATConfig
 from jopat_rl.modules.task_encoder import make_task_encoder
-from jopat_rl.validation import check_finite, check_shape, check_uint8
+from jopat_rl.validation import check_finite, check_index, check_shape, check_uint8
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -153,6 +153,7 @@ class ObservationEncoder(nn.Module):
         if self.task_encoder is not None:
             if task_index is None:
                 raise KeyError(f"key 'task_index' is missing: task_conditioning={cfg.task_conditioning!r}")
+            check_index("task_index", task_index, b)
             feats.append(self.task_encoder(task_index.reshape(b)))
         return self.proj(torch.cat(feats, dim=-1))
 

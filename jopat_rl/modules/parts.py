@@ -39,7 +39,11 @@ from jopat_rl.modules.modality import KeyOf, ModalityPart, masked_mean, optional
 from jopat_rl.modules.normalizer import Normalizer
 from jopat_rl.modules.track_patchifier import TrackHead, TrackPatchifier, VisibilityHead, track_shapes
 from jopat_rl.tracks.grid import query_grid
-from jopat_rl.validation import check_finite, check_probability, check_shape, check_uint8, require
+from jopat_rl.validation import check_finite, check_probability, check_range, check_shape, check_uint8, require
+
+#: Tracks may leave the frame (occluded or out-of-view points), but not by more than this many image
+#: sizes: a value beyond it is a unit error (e.g. normalised vs pixels, or a corrupt cache), not a track.
+TRACK_RANGE_IMAGES = 4
 
 
 class ActionPart(ModalityPart):
@@ -194,7 +198,9 @@ class TrackPart(ModalityPart):
     def target(self, td, key, action_free):
         name = key(self.target_key)
         tracks = require(td, name)
-        check_finite(str(name), tracks)
+        s, r = self.coordinates.image_size, TRACK_RANGE_IMAGES
+        check_range(str(name), tracks, -r * s, (r + 1) * s,
+                    f" (pixels of the {s}x{s} frame, at most {r} image sizes outside it)")
         mask = optional_mask(td, key(self.mask_key), (action_free.shape[0], self.sample_shape[0]), tracks.device)
         return self.normalize(tracks.float()), mask
 
