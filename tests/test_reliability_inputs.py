@@ -149,3 +149,43 @@ def test_lerobot_root_none_is_a_clear_error():
 
     with pytest.raises(TypeError, match=r"data.root \(repo_id 'user/ds'\): expected the path .* got None"):
         check_local_lerobot_root(None, "user/ds")
+
+
+# --- windows -------------------------------------------------------------------------------------
+def test_an_offset_past_every_anchor_warns_with_the_length_and_offset():
+    from tensordict import TensorDict
+
+    from jopat_rl.data.windows import WindowSpec, build_window_samples
+
+    spec = WindowSpec.from_config(JOPATConfig.tiny(future_offset=200))
+    ep = TensorDict({"pixels": torch.zeros(30, 3, 8, 8, dtype=torch.uint8), "action": torch.zeros(30, 4)}, [30])
+    with pytest.warns(UserWarning, match=r"episode 7: 30 frames, but future_offset=200 .* none of its 29 windows"):
+        s = build_window_samples(ep, None, spec, episode_id=7)
+    assert s.batch_size == (29,) and not s["future_mask"].any()
+
+
+def test_an_offset_that_fits_does_not_warn():
+    import warnings
+
+    from tensordict import TensorDict
+
+    from jopat_rl.data.windows import WindowSpec, build_window_samples
+
+    spec = WindowSpec.from_config(JOPATConfig.tiny())
+    ep = TensorDict({"pixels": torch.zeros(30, 3, 8, 8, dtype=torch.uint8), "action": torch.zeros(30, 4)}, [30])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        build_window_samples(ep, None, spec)
+
+
+def test_a_loss_refuses_windows_built_for_another_future_offset():
+    from jopat_rl.data.windows import WindowSpec
+
+    torch.manual_seed(0)
+    cfg = JOPATConfig.tiny(depth=1, future_offset=16)
+    model = JOPATWorldModel(cfg)
+    other = WindowSpec.from_config(JOPATConfig.tiny(future_offset=8))
+    with pytest.raises(ValueError, match=r"window_spec: the windows were built for another JOPATConfig "
+                                         r"\(future_offset: built with 8, the config has 16\)"):
+        JOPATLoss(model, window_spec=other)
+    JOPATLoss(model, window_spec=WindowSpec.from_config(cfg, complete_only=True))  # its own spec is accepted

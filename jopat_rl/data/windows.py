@@ -106,6 +106,20 @@ class WindowSpec:
         return cls(history=cfg.obs_history, future_offset=cfg.future_offset, future_frames=cfg.latent_frames,
                    track_horizon=cfg.track_horizon, action_horizon=cfg.action_horizon, complete_only=complete_only)
 
+    def check_config(self, cfg, where: str = "windows") -> None:
+        """Raise ``ValueError`` unless this spec is the one :meth:`from_config` gives for ``cfg``.
+
+        Shapes alone cannot tell ``future_offset=8`` windows from ``16`` ones: a loss (or a recipe)
+        that knows the spec its data was cut with checks it here, naming every field that differs.
+        """
+        want = WindowSpec.from_config(cfg, complete_only=self.complete_only)
+        diff = [f"{name}: built with {getattr(self, name)}, the config has {getattr(want, name)}"
+                for name in ("history", "future_offset", "future_frames", "track_horizon", "action_horizon")
+                if getattr(self, name) != getattr(want, name)]
+        if diff:
+            raise ValueError(f"{where} were built for another JOPATConfig ({'; '.join(diff)}); rebuild them with "
+                             f"WindowSpec.from_config(cfg) of the model's config")
+
 
 def anchor_steps(num_frames: int, spec: WindowSpec, episode: str | int = "?") -> torch.Tensor:
     """Anchor steps ``t`` of an episode of ``num_frames`` frames (see module docstring)."""
@@ -297,6 +311,10 @@ def build_window_samples(episode: TensorDict, window_tracks: TensorDict | None, 
             return None
         raise
     n = idx.batch_size[0]
+    if not bool(idx["future_mask"].any()):
+        warnings.warn(f"episode {episode_id}: {T} frames, but future_offset={spec.future_offset} (with "
+                      f"future_frames={spec.future_frames}) reaches past its end from every anchor: none of its {n} "
+                      f"windows has a future frame, so it adds no latent target", stacklevel=2)
     has_action = action_key in episode.keys()
     out = {K.FUTURE_MASK: idx["future_mask"], K.ACTION_MASK: idx["action_mask"] & has_action,
            K.IS_ACTION_FREE: torch.full((n,), not has_action), "step": idx["step"],

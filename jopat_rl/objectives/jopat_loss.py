@@ -70,6 +70,9 @@ class JOPATLoss(LossModule):
         lambda_action, lambda_latent, lambda_track, lambda_visibility: weights of the ``loss_*``
             terms; None: the part's ``loss_weight`` (the config's ``lambda_*``).
         loss_weights: weights of other parts by name (e.g. a modality added from outside the package).
+        window_spec: the :class:`~jopat_rl.data.windows.WindowSpec` the training windows were cut with
+            (optional): refused unless it is the world model's config's, since windows built for
+            another ``future_offset`` have the same shapes and would train silently.
 
     Keys are set with :meth:`set_keys`, e.g. ``loss.set_keys(action_chunk="actions")``; a part's key
     name that is no accepted key is read from the batch as it is.
@@ -112,8 +115,11 @@ class JOPATLoss(LossModule):
 
     def __init__(self, world_model: JOPATWorldModel, *, lambda_action: float | None = None,
                  lambda_latent: float | None = None, lambda_track: float | None = None,
-                 lambda_visibility: float | None = None, loss_weights: dict[str, float] | None = None):
+                 lambda_visibility: float | None = None, loss_weights: dict[str, float] | None = None,
+                 window_spec=None):
         super().__init__()
+        if window_spec is not None:
+            window_spec.check_config(world_model.cfg, "JOPATLoss window_spec: the windows")
         self.world_model = world_model
         given = {"action": lambda_action, "latent": lambda_latent, "track": lambda_track,
                  "visibility": lambda_visibility, **(loss_weights or {})}
