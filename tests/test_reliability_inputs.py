@@ -189,3 +189,10 @@ def test_a_loss_refuses_windows_built_for_another_future_offset():
                                          r"\(future_offset: built with 8, the config has 16\)"):
         JOPATLoss(model, window_spec=other)
     JOPATLoss(model, window_spec=WindowSpec.from_config(cfg, complete_only=True))  # its own spec is accepted
+
+
+@pytest.mark.parametrize("value", [math.inf, math.nan])
+def test_a_loss_weight_that_is_no_weight_is_refused(tiny, value):
+    cfg, loss = tiny
+    with pytest.raises(ValueError, match=r"JOPATLoss: loss weights must be (finite|>= 0), got \{'(lambda_)?track'"):
+        JOPATLoss(loss.world_model, lambda_track=value)

@@ -131,6 +131,9 @@ class JOPATLoss(LossModule):
         negative = {n: w for n, w in self.loss_weights.items() if not w >= 0}
         if negative:
             raise ValueError(f"JOPATLoss: loss weights must be >= 0, got {negative}")
+        infinite = {f"lambda_{n}": w for n, w in self.loss_weights.items() if w == float("inf")}
+        if infinite:  # an inf weight makes the summed loss inf, or NaN where its term is zero
+            raise ValueError(f"JOPATLoss: loss weights must be finite, got {infinite}")
         self.out_keys = [f"loss_{n}" for n in parts]
 
     def _key(self, name: str) -> NestedKey:
