@@ -29,21 +29,17 @@ def tasked():
 
 
 # --- tracks, actions, state --------------------------------------------------------------------
-@pytest.mark.parametrize("value", [1e6, -1e6, 64 * 6])
-def test_tracks_far_outside_the_frame_are_refused(tiny, value):
+OUT_OF_RANGE = r"key 'tracks': expected values in \[-256, 320\].*64x64.*got values in"
+NON_FINITE = r"key 'tracks': 1 of .* NaN or inf"
+
+
+@pytest.mark.parametrize("value,message", [(1e6, OUT_OF_RANGE), (-1e6, OUT_OF_RANGE), (64 * 6, OUT_OF_RANGE),
+                                           (math.nan, NON_FINITE), (math.inf, NON_FINITE)])
+def test_tracks_far_outside_the_frame_or_non_finite_are_refused(tiny, value, message):
     cfg, loss = tiny
     batch = make_synthetic_batch(cfg, 2)
     batch["tracks"][0, 3, 5, 0] = value
-    with pytest.raises(ValueError, match=r"key 'tracks': expected values in \[-256, 320\].*64x64.*got values in"):
-        loss(batch)
-
-
-@pytest.mark.parametrize("value", [math.nan, math.inf])
-def test_non_finite_tracks_are_refused(tiny, value):
-    cfg, loss = tiny
-    batch = make_synthetic_batch(cfg, 2)
-    batch["tracks"][1, 0, 0, 1] = value
-    with pytest.raises(ValueError, match=r"key 'tracks': 1 of .* NaN or inf"):
+    with pytest.raises(ValueError, match=message):
         loss(batch)
 
 
