@@ -74,6 +74,7 @@ from tensordict import TensorDict
 
 from jopat_rl.atomic import atomic_write_text, sweep_stale_temps
 from jopat_rl.config import JOPATConfig
+from jopat_rl.data.safe_memmap import check_tensor_memmap, load_tensor_memmap
 from jopat_rl.data.track_cache_key import (  # noqa: F401  (re-exported: the cache's key is part of its API)
     _key_diff,
     key_digest,
@@ -141,7 +142,7 @@ class TrackCache:
         path = self.entry(episode_id)
         if not path.is_dir():
             raise KeyError(f"episode {episode_id}: no track cache entry at {path}")
-        return TensorDict.load_memmap(path)
+        return load_tensor_memmap(path)  # refuses pickled or non-tensor content before tensordict reads it
 
     def clean_stale(self) -> int:
         """Delete ``.tmp-*`` folders left by dead writers; return how many."""
@@ -287,6 +288,7 @@ def merge_caches(dst: str | os.PathLike, *srcs: str | os.PathLike) -> list[int]:
                 if not (a == b).all():
                     raise ValueError(f"episode {e}: conflicting track entries in {dst} and {s}")
                 continue
+            check_tensor_memmap(src.entry(e))  # a planted entry is refused here, not copied to be read later
             shutil.copytree(src.entry(e), out.root / f".tmp-merge-{os.getpid()}-{e}")
             os.rename(out.root / f".tmp-merge-{os.getpid()}-{e}", out.entry(e))
             merged.append(e)

@@ -1,0 +1,114 @@
+"""Hostile files: nothing jopat-rl reads from disk runs code (planted pickles are refused before loading)."""
+import shutil
+import tempfile
+
+import pytest
+import torch
+from tensordict import NonTensorData, TensorDict
+
+from jopat_rl import JOPATConfig
+from jopat_rl.data.buffers import FrameStore, samples_from_source
+from jopat_rl.data.sources import EpisodeListSource
+from jopat_rl.data.track_cache import TrackCache, extract_tracks, merge_caches
+from jopat_rl.data.windows import WindowSpec
+
+SPEC = WindowSpec.from_config(JOPATConfig.tiny())
+
+
+class _Payload:
+    """Unpickling this creates ``marker``: the proof that a load ran code."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def _episodes():
+    g = torch.Generator().manual_seed(0)
+    return [TensorDict({"pixels": torch.randint(0, 255, (6, 3, 32, 32), dtype=torch.uint8, generator=g),
+                        "action": torch.zeros(6, 4)}, [6])]
+
+
+def _cache(root):
+    extract_tracks(EpisodeListSource(_episodes()), root, spec=SPEC, grid_size=5, progress=False)
+    return TrackCache(root)
+
+
+def _plant_pickle(cache, marker, episode=0):
+    """Rewrite ``cache``'s entry with an extra non-tensor field that tensordict stores pickled."""
+    entry = cache.entry(episode)
+    td = TensorDict.load_memmap(entry).to_tensordict()
+    td["note"] = NonTensorData(_Payload(marker))
+    shutil.rmtree(entry)
+    td.memmap(prefix=entry)
+    assert (entry / "note" / "other.pickle").is_file()
+
+
+def _plant_stray_pickle(cache, marker, episode=0):
+    """A top-level ``other.pickle`` beside the tensors (tensordict's non-tensor store of a folder)."""
+    import pickle
+    (cache.entry(episode) / "other.pickle").write_bytes(pickle.dumps({"x": _Payload(marker)}))
+
+
+PLANTS = [_plant_pickle, _plant_stray_pickle]
+
+
+@pytest.fixture
+def marker(tmp_path):
+    return tmp_path / "ran-code"
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_track_cache_read_refuses_planted_pickle(tmp_path, marker, plant):
+    cache = _cache(tmp_path / "c")
+    plant(cache, marker)
+    with pytest.raises(ValueError, match="pickle") as err:
+        cache.read(0)
+    assert str(cache.entry(0)) in str(err.value) and "nothing was loaded" in str(err.value)
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_samples_from_source_refuses_planted_pickle(tmp_path, marker, plant):
+    cache = _cache(tmp_path / "c")
+    plant(cache, marker)
+    store = FrameStore(100, tempfile.mkdtemp(dir=tmp_path))
+    with pytest.raises(ValueError, match="pickle"):
+        samples_from_source(EpisodeListSource(_episodes()), cache, store, SPEC, action_dim=4)
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("dst_has_entry", [True, False])
+def test_merge_caches_refuses_planted_pickle(tmp_path, marker, dst_has_entry):
+    src = _cache(tmp_path / "src")
+    _plant_pickle(src, marker)
+    dst = _cache(tmp_path / "dst") if dst_has_entry else TrackCache(tmp_path / "dst")
+    with pytest.raises(ValueError, match="pickle"):
+        merge_caches(dst.root, src.root)
+    assert not marker.exists()
+    assert dst.episodes() == ([0] if dst_has_entry else [])  # nothing planted was copied in
+
+
+def test_track_cache_refuses_tensorclass_and_truncated_leaf(tmp_path):
+    import json
+    cache = _cache(tmp_path / "c")
+    meta_path = cache.entry(0) / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    meta_path.write_text(json.dumps({**meta, "_tensorclass_type": "os.system"}))
+    with pytest.raises(ValueError, match="os.system"):
+        cache.read(0)
+    meta_path.write_text(json.dumps(meta))
+    cache.read(0)  # the untouched entry still reads
+    leaf = cache.entry(0) / "num_frames.memmap"
+    leaf.write_bytes(leaf.read_bytes()[:3])
+    with pytest.raises(ValueError, match=r"num_frames.memmap should hold 8 bytes .* found 3 bytes"):
+        cache.read(0)
+
+
+def test_valid_track_cache_reads_the_same(tmp_path):
+    cache = _cache(tmp_path / "c")
+    a = cache.read(0)
+    b = TensorDict.load_memmap(cache.entry(0))
+    assert (a == b).all() and set(a.keys(True, True)) == set(b.keys(True, True))
