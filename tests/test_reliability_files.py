@@ -112,3 +112,39 @@ def test_valid_track_cache_reads_the_same(tmp_path):
     a = cache.read(0)
     b = TensorDict.load_memmap(cache.entry(0))
     assert (a == b).all() and set(a.keys(True, True)) == set(b.keys(True, True))
+
+
+def _latent_cache(root):
+    from jopat_rl.data.latent_cache import build_latent_cache
+    from jopat_rl.modules.latent_encoder import PooledPixelLatentEncoder
+
+    frames = torch.randint(0, 256, (10, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    return build_latent_cache(frames, PooledPixelLatentEncoder(8), root, shard_size=4, progress=False), frames
+
+
+def test_latent_cache_refuses_a_manifest_larger_than_its_file(tmp_path):
+    from jopat_rl.data.latent_cache import LatentCache
+
+    cache, _ = _latent_cache(tmp_path)
+    size = cache.latents_path.stat().st_size
+    m = cache.manifest()
+    cache.write_manifest({**m, "num_frames": 10**9})
+    with pytest.raises(ValueError, match=rf"latents.memmap: expected 256000000000 bytes .* found {size} bytes"):
+        _ = LatentCache(cache.folder).latents
+    assert cache.latents_path.stat().st_size == size  # not grown to the manifest's claim
+    with pytest.raises(ValueError, match=r"num_frames=1000000000 does not match this build's"):
+        _latent_cache(tmp_path)
+    cache.write_manifest({**m, "latent_shape": [4, "x", 4]})
+    with pytest.raises(ValueError, match=r"latent_shape=\[4, 'x', 4\]; expected ints >= 1"):
+        _ = LatentCache(cache.folder).latents
+
+
+def test_latent_cache_refuses_a_truncated_latents_file(tmp_path):
+    cache, frames = _latent_cache(tmp_path)
+    full = cache.latents_path.read_bytes()
+    cache.latents_path.write_bytes(full[:len(full) // 2])
+    with pytest.raises(ValueError, match=rf"expected {len(full)} bytes \(float32 \[10, 4, 4, 4\]\), found {len(full) // 2}"):
+        _ = cache.latents
+    assert cache.latents_path.stat().st_size == len(full) // 2  # not silently grown back with zero rows
+    cache.latents_path.write_bytes(full)
+    assert torch.equal(cache.latents[:], _latent_cache(tmp_path)[0].latents[:])  # the intact file reads as before

@@ -154,6 +154,23 @@ def _publish(tensor: torch.Tensor, path: Path) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def _manifest_shape(m: dict, where: Path) -> list[int]:  # [num_frames, C, h, w], checked
+    shape = [m.get("num_frames"), *(m.get("latent_shape") or [None])]
+    if len(shape) != 4 or not all(type(x) is int and x >= 1 for x in shape):
+        raise ValueError(f"{where}: num_frames={m.get('num_frames')!r}, latent_shape={m.get('latent_shape')!r}; expected ints >= 1")
+    return shape
+
+
+def _open_rows(path: Path, shape) -> MemoryMappedTensor:
+    """The float32 memmap ``path`` of ``shape`` if the file holds exactly that many bytes (``from_filename``
+    grows a short file to the shape asked for, reading zeros: a truncated file or an edited manifest)."""
+    need, found = 4 * int(torch.Size(shape).numel()), path.stat().st_size  # FileNotFoundError: see _consolidate
+    if found != need:
+        raise ValueError(f"{path}: expected {need} bytes (float32 {list(shape)}), found {found} bytes: "
+                         f"truncated or not this cache's; delete the cache folder {path.parent} to rebuild it")
+    return MemoryMappedTensor.from_filename(path, dtype=torch.float32, shape=torch.Size(shape))
+
+
 class LatentCache:
     """One key's folder (see the module docstring). ``latents`` is the complete memmap
     ``float32 [num_frames, C, h, w]``, row ``i`` = the latent of the ``i``-th encoded frame."""
@@ -194,11 +211,9 @@ class LatentCache:
 
     @property
     def latents(self) -> MemoryMappedTensor:
-        m = self.manifest()
         if not self.is_complete:
             raise FileNotFoundError(f"{self.folder}: latent cache incomplete; run build_latent_cache to finish it")
-        shape = torch.Size([m["num_frames"], *m["latent_shape"]])
-        return MemoryMappedTensor.from_filename(self.latents_path, dtype=torch.float32, shape=shape)
+        return _open_rows(self.latents_path, _manifest_shape(self.manifest(), self.manifest_path))
 
     def clean_stale(self) -> int:
         """Delete ``.tmp-*`` files left by dead writers; return how many."""
@@ -288,8 +303,9 @@ def _open_cache(frames, encoder: nn.Module, root, index: torch.Tensor, fingerpri
     cache = LatentCache(Path(root) / f"{type(encoder).__name__}-{key[:16]}")
     cache.folder.mkdir(parents=True, exist_ok=True)
     m = cache.manifest()
-    if m is not None and m.get("key") != key:  # a 16-hex-digit prefix collision, or a foreign folder
-        raise ValueError(f"{cache.manifest_path}: key {m.get('key')!r} does not match this build's {key!r}")
+    if m is not None and (m.get("key"), m.get("num_frames")) != (key, n):  # a prefix collision, a foreign folder,
+        raise ValueError(f"{cache.manifest_path}: key {m.get('key')!r} with num_frames={m.get('num_frames')!r} "
+                         f"does not match this build's {key!r} of {n} frames")  # or an edited manifest
     if m is None:
         m = {"format": FORMAT_VERSION, "key": key, "encoder": identity, "frames_fingerprint": fp,
              "num_frames": n, "frame_shape": list(_frames_at(frames, index[:1]).shape[1:]),
@@ -335,15 +351,14 @@ def _consolidate(cache: LatentCache, shards: int, shard_size: int) -> None:
             cache.shard_path(s).unlink(missing_ok=True)
         return
     m = cache.manifest()
-    shape = [m["num_frames"], *m["latent_shape"]]
+    shape = _manifest_shape(m, cache.manifest_path)
     tmp = cache.folder / f".tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}-latents.memmap"
     try:
         out = MemoryMappedTensor.empty(shape, dtype=torch.float32, filename=tmp)
         for s in range(shards):
             a, b = s * shard_size, min((s + 1) * shard_size, shape[0])
             try:
-                out[a:b] = MemoryMappedTensor.from_filename(cache.shard_path(s), dtype=torch.float32,
-                                                            shape=torch.Size([b - a, *shape[1:]]))
+                out[a:b] = _open_rows(cache.shard_path(s), [b - a, *shape[1:]])
             except FileNotFoundError:
                 if cache.is_complete:  # another writer published latents.memmap meanwhile
                     return
