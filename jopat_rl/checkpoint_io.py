@@ -209,8 +209,25 @@ def load_state_strictly(model: nn.Module, state: dict, where: str, ignore_prefix
     """Load ``state`` only if every key and shape matches (frozen ``ignore_prefix`` weights aside,
     e.g. :data:`jopat_rl.modules.world_model.FROZEN_PREFIX`)."""
     kept = (lambda k: not k.startswith(ignore_prefix)) if ignore_prefix else None
-    load = check_state_matches(model.state_dict(), state, where, kept)
+    own = model.state_dict()
+    load = check_state_matches(own, state, where, kept)
+    check_state_values(own, {k: state[k] for k in load}, where)
     model.load_state_dict({k: state[k] for k in load}, strict=False)
+
+
+def check_state_values(own: dict, theirs: dict, where: str) -> None:
+    """Refuse saved weights that ``load_state_dict`` would silently cast or that poison every output:
+    a floating weight stored as an integer or bool, or holding NaN/inf, named with what was found."""
+    bad = []
+    for k, v in theirs.items():
+        want = own[k].dtype
+        if want.is_floating_point and not (v.dtype.is_floating_point or v.dtype.is_complex):
+            bad.append(f"{k}: stored as {v.dtype}, expected {want}")
+        elif v.dtype.is_floating_point and v.numel() and not bool(torch.isfinite(v).all()):
+            bad.append(f"{k}: {int((~torch.isfinite(v)).sum())} of {v.numel()} values are NaN or inf")
+    if bad:
+        raise ValueError(f"{where}: weights that cannot be this model's ({'; '.join(bad[:5])}"
+                         f"{f'; and {len(bad) - 5} more' if len(bad) > 5 else ''}); nothing was loaded")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -230,7 +247,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 __all__ = ["read_checkpoint", "UnsafeCheckpointError", "plain_data_problems", "check_plain_data", "convert",
-           "config_mismatch", "check_config", "check_state_matches", "load_state_strictly", "NON_ARCHITECTURAL_FIELDS"]
+           "config_mismatch", "check_config", "check_state_matches", "check_state_values", "load_state_strictly",
+           "NON_ARCHITECTURAL_FIELDS"]
 
 
 if __name__ == "__main__":

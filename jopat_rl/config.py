@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import unicodedata
 from dataclasses import dataclass
 
 PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")  # diffusers' names
@@ -60,6 +61,19 @@ _AT_LEAST = {
     "latent_downsample": 1, "track_time_padding": 0, "depth": 1, "hidden_dim": 1, "num_heads": 1,
     "num_registers": 0, "num_train_timesteps": 1, "num_inference_steps": 1,
 }
+# The largest value of each size no JOPAT model can usefully exceed (the paper's in brackets). A
+# config.json or override beyond them would allocate terabytes before a weight is compared, so they
+# are refused first; the weights' shapes are then checked against the config before it is built.
+_AT_MOST = {
+    "image_size": 4096, "obs_history": 64, "future_offset": 10_000, "action_horizon": 4096,  # 224, 2, 16, 19
+    "track_horizon": 4096, "executed_prefix": 4096, "action_dim": 4096, "state_dim": 4096,  # 19, 8, 7, 0
+    "num_views": 64, "latent_channels": 1024, "latent_frames": 1024, "latent_downsample": 1024,  # 1, 4, 2, 8
+    "track_time_padding": 1024, "depth": 256, "hidden_dim": 16384, "num_heads": 1024,  # 1, 12, 768, 12
+    "num_registers": 4096, "num_train_timesteps": 100_000, "num_inference_steps": 100_000,  # 8, 100, 10
+    "mlp_ratio": 64, "track_displacement_scale": 1e6,  # 4, 4
+}
+_TUPLE_AT_MOST = 1024  # each entry of latent_patch, track_grid (25x25 in the paper), track_patch
+_MAX_TASKS = 100_000
 
 
 @dataclass
@@ -304,17 +318,40 @@ class JOPATConfig:
                 yield f"{f.name}={v!r} must be an integer"
             elif f.type == "float" and (isinstance(v, bool) or not isinstance(v, (int, float))):
                 yield f"{f.name}={v!r} must be a number"
+            elif f.type == "float" and not math.isfinite(v):
+                yield f"{f.name}={v!r} must be a finite number"
             elif f.type.startswith("tuple[int"):
                 n = f.type.count("int")
                 if (not isinstance(v, tuple) or len(v) != n
                         or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 1 for x in v)):
                     yield f"{f.name}={v!r} must be {n} positive integers, e.g. {f.default!r}"
+                elif max(v) > _TUPLE_AT_MOST:
+                    yield f"{f.name}={v!r} must be at most {_TUPLE_AT_MOST} each (no JOPAT model is that large)"
             elif f.name in _AT_LEAST and v < _AT_LEAST[f.name]:
                 yield f"{f.name}={v!r} must be >= {_AT_LEAST[f.name]}"
+            if f.name in _AT_MOST and isinstance(v, (int, float)) and not isinstance(v, bool) and v > _AT_MOST[f.name]:
+                yield f"{f.name}={v!r} must be <= {_AT_MOST[f.name]} (no JOPAT model is that large)"
+        yield from self._task_name_problems()
         if isinstance(self.mlp_ratio, (int, float)) and not self.mlp_ratio > 0:
             yield f"mlp_ratio={self.mlp_ratio!r} must be > 0"
         if isinstance(self.dropout, (int, float)) and not 0 <= self.dropout < 1:
             yield f"dropout={self.dropout!r} must lie in [0, 1)"
+
+    def _task_name_problems(self):
+        """Task names are looked up as strings (:func:`~jopat_rl.modules.task_encoder.task_index_of`
+        compares them in Unicode NFC), so one string, an empty name or two names equal in NFC are refused."""
+        names = self.task_names
+        if not isinstance(names, tuple) or not all(isinstance(n, str) for n in names):
+            yield f"task_names={names!r} must be a list of task strings (one string is not a list of tasks)"
+            return
+        if len(names) > _MAX_TASKS:
+            yield f"task_names has {len(names)} entries; at most {_MAX_TASKS}"
+        if any(not n.strip() for n in names):
+            yield f"task_names={names!r} holds an empty name"
+        seen = [unicodedata.normalize("NFC", n) for n in names]
+        dup = sorted({n for n in seen if seen.count(n) > 1})
+        if dup:
+            yield f"task_names holds {dup} more than once (compared in Unicode NFC); each task must be named once"
 
     def _problems(self):
         basic = list(self._type_and_range_problems())
@@ -358,8 +395,8 @@ class JOPATConfig:
             yield f"track_displacement_scale={self.track_displacement_scale} must be > 0"
         for name in ("clip_action", "clip_track"):
             v = getattr(self, name)
-            if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0):
-                yield f"{name}={v!r} must be a positive number or None"
+            if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v < math.inf):
+                yield f"{name}={v!r} must be a positive finite number or None"
         if isinstance(self.num_views, int) and self.num_views < 1:
             yield f"num_views={self.num_views} must be at least 1 (the number of cameras the encoder sees)"
         if self.hidden_dim % self.num_heads:

@@ -15,6 +15,7 @@ multi-task policy must be told its task. Both encoders map a ``task_index`` (an 
 from __future__ import annotations
 
 import os
+import unicodedata
 from collections.abc import Sequence
 
 import torch
@@ -24,14 +25,16 @@ from jopat_rl.config import JOPATConfig
 
 
 def task_index_of(task_names: Sequence[str], tasks: str | Sequence[str]) -> torch.Tensor:
-    """Indices of ``tasks`` in ``task_names``, with an error naming any unknown task."""
+    """Indices of ``tasks`` in ``task_names``, with an error naming any unknown task. Strings are
+    compared in Unicode NFC, so ``"café"`` typed precomposed or decomposed is the same task."""
     single = isinstance(tasks, str)
     tasks = [tasks] if single else list(tasks)
-    lookup = {name: i for i, name in enumerate(task_names)}
-    unknown = [t for t in tasks if t not in lookup]
+    lookup = {unicodedata.normalize("NFC", name): i for i, name in enumerate(task_names)}
+    unknown = [t for t in tasks if not isinstance(t, str) or unicodedata.normalize("NFC", t) not in lookup]
     if unknown:
-        raise KeyError(f"unknown task strings {unknown[:3]}; the config knows {len(lookup)}: {list(lookup)[:5]}")
-    idx = torch.tensor([lookup[t] for t in tasks], dtype=torch.long)
+        raise KeyError(f"unknown task strings {unknown[:3]} (ascii: {[ascii(t) for t in unknown[:3]]}); the config "
+                       f"knows {len(lookup)}: {list(task_names)[:5]}")
+    idx = torch.tensor([lookup[unicodedata.normalize("NFC", t)] for t in tasks], dtype=torch.long)
     return idx[0] if single else idx
 
 
@@ -65,8 +68,9 @@ class TextTaskEncoder(nn.Module):
             from transformers import AutoModel, AutoTokenizer
         except ImportError as err:  # pragma: no cover - depends on the install
             raise ImportError("task_conditioning='text' needs transformers: pip install 'jopat-rl[text]'") from err
-        tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True)
-        model = AutoModel.from_pretrained(path, local_files_only=True).eval()
+        # trust_remote_code=False: a folder that declares its own code is refused, never run (nor asked about)
+        tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True, trust_remote_code=False)
+        model = AutoModel.from_pretrained(path, local_files_only=True, trust_remote_code=False).eval()
         with torch.no_grad():
             tokens = tokenizer(list(task_names), padding=True, return_tensors="pt")
             if hasattr(model, "get_text_features"):  # CLIP: the projected pooled feature

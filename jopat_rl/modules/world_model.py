@@ -295,7 +295,8 @@ class JOPATWorldModel(nn.Module):
         payload = read_checkpoint(path)
         if "config" not in payload or "state_dict" not in payload:
             raise ValueError(f"{path} is not a JOPATWorldModel.save file (keys {sorted(payload)[:6]})")
-        cfg = JOPATConfig.from_dict({**payload["config"], **config_overrides})
+        cfg = _saved_config(payload["config"], config_overrides, f"checkpoint {path}")
+        check_saved_shapes(cfg, payload["state_dict"], f"checkpoint {path}")
         model = cls(cfg)
         load_state_strictly(model, payload["state_dict"], f"checkpoint {path}", ignore_prefix=FROZEN_PREFIX)
         return model.to(map_location) if map_location not in (None, "cpu") else model
@@ -318,10 +319,41 @@ class JOPATWorldModel(nn.Module):
         from jopat_rl.model_directory import check_frozen, read_pretrained
 
         saved = read_pretrained(directory)
-        cfg = JOPATConfig.from_dict({**saved["config"], **config_overrides})
+        cfg = _saved_config(saved["config"], config_overrides, f"{directory}/config.json")
+        check_saved_shapes(cfg, saved["state_dict"], f"model directory {directory}")
         model = cls(cfg)
         check_frozen(saved["frozen"], model, f"from_pretrained({str(directory)!r})")
         load_state_strictly(model, saved["state_dict"], f"model directory {directory}", ignore_prefix=FROZEN_PREFIX)
         return model.to(map_location) if map_location not in (None, "cpu") else model
 
-__all__ = ["JOPATWorldModel", "FROZEN_PREFIX"]
+
+def _saved_config(saved: dict, overrides: dict, where: str) -> JOPATConfig:
+    """The saved config with ``overrides``; a field no model can have is refused naming the file."""
+    try:
+        return JOPATConfig.from_dict({**saved, **overrides})
+    except ValueError as err:
+        given = f" with overrides {sorted(overrides)}" if overrides else ""
+        raise ValueError(f"{where}{given}: {err}\nNothing was loaded") from None
+
+
+def check_saved_shapes(cfg: JOPATConfig, state: dict, where: str) -> None:
+    """Refuse ``state`` (saved weights) unless its keys and shapes are the ones ``cfg`` builds, before the
+    model is built: a ``config.json`` edited to ``depth=1e5`` must not allocate the model it describes. The
+    shapes come from building ``cfg`` under :class:`~torch._subclasses.fake_tensor.FakeTensorMode`
+    (tensors without storage), with weight-free stand-ins for the frozen encoders, whose files hold no
+    trainable shape; a text encoder's table depends on its folder and is compared after the real build."""
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    from jopat_rl.checkpoint_io import check_state_matches
+
+    text = cfg.task_conditioning == "text"
+    stand_in = cfg.replace(latent_encoder="pooled_pixels", latent_encoder_path=None, encoder_weights=None,
+                           **({"task_conditioning": "embedding", "text_encoder_path": None} if text else {}))
+    with FakeTensorMode():
+        shapes = {k: v.shape for k, v in JOPATWorldModel(stand_in).state_dict().items()}
+    own = {k: torch.empty(s, device="meta") for k, s in shapes.items()}
+    kept = lambda k: not k.startswith(FROZEN_PREFIX) and not (text and "task_encoder." in k)  # noqa: E731
+    check_state_matches(own, state, f"{where}: the saved config vs its weights", kept)
+
+
+__all__ = ["JOPATWorldModel", "FROZEN_PREFIX", "check_saved_shapes"]
