@@ -148,3 +148,76 @@ def test_latent_cache_refuses_a_truncated_latents_file(tmp_path):
     assert cache.latents_path.stat().st_size == len(full) // 2  # not silently grown back with zero rows
     cache.latents_path.write_bytes(full)
     assert torch.equal(cache.latents[:], _latent_cache(tmp_path)[0].latents[:])  # the intact file reads as before
+
+
+# --- every reader of a file this process did not write, fed a planted pickle ------------------------
+def _planted(path, marker):
+    import pickle
+
+    path.write_bytes(pickle.dumps({"state_dict": _Payload(marker)}))
+
+
+def _read_checkpoint(tmp_path, marker):
+    from jopat_rl.checkpoint_io import read_checkpoint
+
+    torch.save({"x": _Payload(marker)}, tmp_path / "ckpt.pt")
+    read_checkpoint(tmp_path / "ckpt.pt")
+
+
+def _model_save_file(tmp_path, marker):
+    from jopat_rl.modules import JOPATWorldModel
+
+    torch.save({"config": JOPATConfig.tiny(depth=1).to_dict(), "state_dict": _Payload(marker)}, tmp_path / "m.pt")
+    JOPATWorldModel.load(tmp_path / "m.pt")
+
+
+def _model_directory(file_name):
+    def read(tmp_path, marker):
+        from jopat_rl.modules import JOPATWorldModel
+
+        d = tmp_path / "model"
+        JOPATWorldModel(JOPATConfig.tiny(depth=1)).save_pretrained(d)
+        _planted(d / file_name, marker)
+        JOPATWorldModel.from_pretrained(d)
+    read.__name__ = f"model_directory_{file_name}"
+    return read
+
+
+def _latent_cache_file(file_name):
+    def read(tmp_path, marker):
+        from jopat_rl.data.latent_cache import LatentCache
+
+        cache, _ = _latent_cache(tmp_path)
+        _planted(cache.folder / file_name, marker)
+        _ = LatentCache(cache.folder).latents
+    read.__name__ = f"latent_cache_{file_name}"
+    return read
+
+
+def _track_cache_entry(tmp_path, marker):
+    cache = _cache(tmp_path / "c")
+    _plant_pickle(cache, marker)
+    cache.read(0)
+
+
+READERS = [_read_checkpoint, _model_save_file, _model_directory("config.json"), _model_directory("model.safetensors"),
+           _latent_cache_file("manifest.json"), _latent_cache_file("latents.memmap"), _track_cache_entry]
+
+
+@pytest.mark.parametrize("reader", READERS, ids=lambda r: r.__name__.strip("_"))
+def test_every_reader_refuses_a_planted_pickle_by_name(tmp_path, marker, reader):
+    with pytest.raises(ValueError) as err:
+        reader(tmp_path, marker)
+    assert not marker.exists(), "the planted pickle ran code"
+    assert "nothing was loaded" in str(err.value) or "expected" in str(err.value), err.value
+    assert str(tmp_path) in str(err.value), f"the error must name the file: {err.value}"
+
+
+def test_episode_log_skips_a_planted_pickle_without_running_it(tmp_path, marker):
+    from jopat_rl.evaluation.episode_log import EpisodeLog
+
+    log = EpisodeLog(tmp_path / "episodes.jsonl", run="a")
+    _planted(log.path, marker)
+    assert log.read(all_runs=True) == [] and not marker.exists()
+    log.append({"key": "k", "success": True})
+    assert log.finished() == {"k": {"run": "a", "key": "k", "success": True}}

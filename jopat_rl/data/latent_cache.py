@@ -162,8 +162,7 @@ def _manifest_shape(m: dict, where: Path) -> list[int]:  # [num_frames, C, h, w]
 
 
 def _open_rows(path: Path, shape) -> MemoryMappedTensor:
-    """The float32 memmap ``path`` of ``shape`` if the file holds exactly that many bytes (``from_filename``
-    grows a short file to the shape asked for, reading zeros: a truncated file or an edited manifest)."""
+    """The float32 memmap ``path`` of ``shape`` if its size is exact (``from_filename`` grows a short file)."""
     need, found = 4 * int(torch.Size(shape).numel()), path.stat().st_size  # FileNotFoundError: see _consolidate
     if found != need:
         raise ValueError(f"{path}: expected {need} bytes (float32 {list(shape)}), found {found} bytes: "
@@ -172,8 +171,7 @@ def _open_rows(path: Path, shape) -> MemoryMappedTensor:
 
 
 class LatentCache:
-    """One key's folder (see the module docstring). ``latents`` is the complete memmap
-    ``float32 [num_frames, C, h, w]``, row ``i`` = the latent of the ``i``-th encoded frame."""
+    """One key's folder (module docstring); ``latents``: ``float32 [num_frames, C, h, w]``, row ``i`` of frame ``i``."""
 
     def __init__(self, folder: str | os.PathLike):
         self.folder = Path(folder)
@@ -185,9 +183,11 @@ class LatentCache:
 
     def manifest(self) -> dict | None:
         try:
-            return json.loads(self.manifest_path.read_text())
+            return json.loads(self.manifest_path.read_bytes())
         except FileNotFoundError:
             return None
+        except ValueError as err:  # UnicodeDecodeError too: e.g. a planted pickle
+            raise ValueError(f"{self.manifest_path} is not JSON ({err}); nothing was loaded") from None
 
     def write_manifest(self, m: dict) -> None:
         atomic_write_text(self.manifest_path, json.dumps(m, indent=1, sort_keys=True))
@@ -303,9 +303,9 @@ def _open_cache(frames, encoder: nn.Module, root, index: torch.Tensor, fingerpri
     cache = LatentCache(Path(root) / f"{type(encoder).__name__}-{key[:16]}")
     cache.folder.mkdir(parents=True, exist_ok=True)
     m = cache.manifest()
-    if m is not None and (m.get("key"), m.get("num_frames")) != (key, n):  # a prefix collision, a foreign folder,
+    if m is not None and (m.get("key"), m.get("num_frames")) != (key, n):  # a prefix collision, an edited manifest
         raise ValueError(f"{cache.manifest_path}: key {m.get('key')!r} with num_frames={m.get('num_frames')!r} "
-                         f"does not match this build's {key!r} of {n} frames")  # or an edited manifest
+                         f"does not match this build's {key!r} of {n} frames")
     if m is None:
         m = {"format": FORMAT_VERSION, "key": key, "encoder": identity, "frames_fingerprint": fp,
              "num_frames": n, "frame_shape": list(_frames_at(frames, index[:1]).shape[1:]),

@@ -61,7 +61,8 @@ class EpisodeLog:
         if not self.path.exists():
             return []
         out = []
-        for line in self.path.read_text().splitlines():
+        # bytes decoded leniently: a binary line (a planted pickle, a torn write) is one more line that does not parse
+        for line in self.path.read_bytes().decode("utf-8", errors="replace").splitlines():
             try:
                 rec = json.loads(line)
             except json.JSONDecodeError:
