@@ -157,25 +157,18 @@ def test_task_index(losses, key, variant, apply, expected):
 
 
 # --- config fields -------------------------------------------------------------------------------
-def _gap(reason):
-    return pytest.mark.xfail(strict=True, reason=f"issue 25: {reason}")
-
-
 @pytest.mark.parametrize("fields,name", [
     ({"image_size": 0}, "image_size"),
     ({"image_size": 63}, "image_size"),
     ({"lambda_track": -1.0}, "lambda_track"),
     ({"task_conditioning": "embedding"}, "task_names"),
     ({"task_conditioning": "bogus"}, "task_conditioning"),
-    pytest.param({"lambda_track": math.nan}, "lambda_track", marks=_gap("JOPATConfig accepts lambda_track=nan")),
-    pytest.param({"track_displacement_scale": math.inf}, "track_displacement_scale",
-                 marks=_gap("JOPATConfig accepts track_displacement_scale=inf")),
-    pytest.param({"task_conditioning": "embedding", "task_names": "pick"}, "task_names",
-                 marks=_gap("a task_names string becomes one task per character")),
-    pytest.param({"task_conditioning": "embedding", "task_names": ("a", "a")}, "task_names",
-                 marks=_gap("duplicate task names are accepted")),
-    pytest.param({"task_conditioning": "embedding", "task_names": ("a", "")}, "task_names",
-                 marks=_gap("an empty task name is accepted")),
+    ({"lambda_track": math.nan}, "lambda_track"),
+    ({"track_displacement_scale": math.inf}, "track_displacement_scale"),
+    ({"task_conditioning": "embedding", "task_names": "pick"}, "task_names"),
+    ({"task_conditioning": "embedding", "task_names": ("a", "a")}, "task_names"),
+    ({"task_conditioning": "embedding", "task_names": ("a", "")}, "task_names"),
+    ({"task_conditioning": "embedding", "task_names": ("caf\u00e9", "cafe\u0301")}, "task_names"),
 ], ids=lambda v: str(v) if isinstance(v, str) else None)
 def test_config_fields(fields, name):
     with pytest.raises((ValueError, TypeError)) as err:
