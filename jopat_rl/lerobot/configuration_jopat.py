@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -43,7 +44,23 @@ PRESETS = ("tiny", "paper", "paper_architecture")
 # Set from the LeRobot features, never by hand: a mismatch would only show as a shape error in the model.
 FROM_FEATURES = ("action_dim", "state_dim", "num_views")
 
-__all__ = ["JOPATLeRobotConfig", "PRESETS"]
+__all__ = ["JOPATLeRobotConfig", "PRESETS", "refuse_missing_local_path"]
+
+
+def looks_local(name) -> bool:
+    """Whether ``name`` can only mean a local folder, never a hub repo id (``owner/name``): an
+    absolute path, ``~``, a name starting with ``.`` or ``runs``, a backslash or more than one ``/``."""
+    s = os.fspath(name)
+    return os.path.isabs(s) or s.startswith((".", "~", "runs")) or "\\" in s or s.count("/") > 1
+
+
+def refuse_missing_local_path(name) -> None:
+    """Raise ``FileNotFoundError`` for a local-looking path that does not exist, before LeRobot sends it
+    to the hub (an ``HFValidationError``, or five network retries, for what is a typo in a path)."""
+    s = os.fspath(name)
+    if looks_local(s) and not os.path.isdir(s):
+        raise FileNotFoundError(f"pretrained_name_or_path={s!r}: expected a local model folder (config.json + "
+                                f"model.safetensors), found no such directory; a hub repo id has the form owner/name")
 
 
 @PreTrainedConfig.register_subclass("jopat")
@@ -102,6 +119,12 @@ class JOPATLeRobotConfig(PreTrainedConfig):
             raise ValueError(f"policy.overrides: {derived} come from the dataset / env features "
                              f"(action, observation.state, the cameras); do not set them")
         self.jopat_config()  # every JOPATConfig problem now, not at the first batch
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *args, **kwargs):
+        """LeRobot's ``from_pretrained``; a local path that does not exist is refused at once, offline."""
+        refuse_missing_local_path(pretrained_name_or_path)
+        return super().from_pretrained(pretrained_name_or_path, *args, **kwargs)
 
     # --- the project's config -----------------------------------------------------------------
     def jopat_config(self, action_dim: int | None = None, state_dim: int | None = None,

@@ -55,7 +55,7 @@ from torch import Tensor
 
 from jopat_rl import keys as K
 from jopat_rl.config import JOPATConfig
-from jopat_rl.lerobot.configuration_jopat import JOPATLeRobotConfig
+from jopat_rl.lerobot.configuration_jopat import JOPATLeRobotConfig, refuse_missing_local_path
 from jopat_rl.modules.world_model import FROZEN_PREFIX, JOPATWorldModel
 from jopat_rl.tracks.grid import query_grid
 
@@ -64,10 +64,29 @@ __all__ = ["JOPATLeRobotPolicy", "lerobot_batch_to_jopat"]
 _PREFIX = "model."  # the world model's attribute name: its state-dict keys start with it
 
 
+def _check_frame_values(frames: Tensor, key: str) -> None:
+    """Refuse frames that are neither uint8 nor LeRobot's float ``[0, 1]`` (what its dataloader gives):
+    float ``[0, 255]``, ``[-1, 1]``, uint16 or NaN frames would otherwise saturate without a word."""
+    if frames.dtype == torch.uint8:
+        return
+    if not frames.is_floating_point():
+        raise ValueError(f"camera {key!r}: expected uint8 or float frames in [0, 1] (LeRobot's images), "
+                         f"found dtype {frames.dtype}")
+    if frames.numel() == 0:
+        return
+    if not bool(torch.isfinite(frames).all()):
+        raise ValueError(f"camera {key!r}: expected float frames in [0, 1], found NaN or inf values")
+    lo, hi = float(frames.min()), float(frames.max())
+    if lo < 0.0 or hi > 1.0:
+        raise ValueError(f"camera {key!r}: expected float frames in [0, 1] (LeRobot's images), found values "
+                         f"in [{lo:g}, {hi:g}]; give uint8 frames or divide by 255")
+
+
 def _to_uint8(frames: Tensor, size: int, key: str) -> Tensor:
     """LeRobot frames (float ``[0, 1]`` or uint8, ``[..., 3, h, w]``) -> uint8 ``[..., 3, size, size]``."""
     if frames.ndim < 4 or frames.shape[-3] != 3:
         raise ValueError(f"key {key!r}: expected frames [B, (T,) 3, H, W], got {list(frames.shape)}")
+    _check_frame_values(frames, key)
     lead = frames.shape[:-3]
     x = frames.reshape(-1, *frames.shape[-3:])
     if x.dtype != torch.uint8:
@@ -278,6 +297,13 @@ class JOPATLeRobotPolicy(PreTrainedPolicy):
         return td.get(policy.action_keys[0])
 
     # --- files -----------------------------------------------------------------------------------
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *args, **kwargs):
+        """LeRobot's ``from_pretrained``, but a local path that does not exist is refused at once,
+        offline, instead of being sent to the hub as a repo id (see :func:`refuse_missing_local_path`)."""
+        refuse_missing_local_path(pretrained_name_or_path)
+        return super().from_pretrained(pretrained_name_or_path, *args, **kwargs)
+
     def _save_pretrained(self, save_directory: Path) -> None:
         from safetensors.torch import save
 

@@ -1,0 +1,70 @@
+"""Reliability of the LeRobot routes (issue 25): the plugin refuses frames LeRobot never gives and
+missing local model folders; the plugin and the recipe build the same model from the same dataset."""
+import os
+import time
+
+import pytest
+import torch
+
+pytest.importorskip("lerobot")
+
+CAM, WRIST = "observation.images.front", "observation.images.wrist"
+OVERRIDES = {"depth": 1, "executed_prefix": 4}
+
+
+def _plugin():
+    from lerobot.configs.parser import load_plugin
+
+    load_plugin("jopat_rl.lerobot")
+
+
+def _hand_policy():
+    """A policy over one 32x32 camera and a 4-d action, built from features alone."""
+    _plugin()
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from jopat_rl.lerobot.configuration_jopat import JOPATLeRobotConfig
+    from jopat_rl.lerobot.modeling_jopat import JOPATLeRobotPolicy
+
+    cfg = JOPATLeRobotConfig(device="cpu", overrides=dict(OVERRIDES),
+                             input_features={CAM: PolicyFeature(FeatureType.VISUAL, (3, 32, 32))},
+                             output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))})
+    return JOPATLeRobotPolicy(cfg)
+
+
+BAD_FRAMES = {
+    "float [0, 255]": (lambda: torch.rand(1, 3, 32, 32) * 255, r"found values in \[0"),
+    "float [-1, 1]": (lambda: torch.rand(1, 3, 32, 32) * 2 - 1, r"found values in \[-"),
+    "NaN": (lambda: torch.full((1, 3, 32, 32), float("nan")), "NaN or inf"),
+    "uint16": (lambda: torch.zeros(1, 3, 32, 32, dtype=torch.uint16), "found dtype torch.uint16"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_FRAMES))
+def test_plugin_refuses_frames_lerobot_never_gives(case):
+    policy = _hand_policy()
+    make, found = BAD_FRAMES[case]
+    with pytest.raises(ValueError, match=rf"camera '{CAM}': expected (uint8 or )?float frames in \[0, 1\].*{found}"):
+        policy.select_action({CAM: make()})
+
+
+def test_plugin_accepts_what_lerobot_gives():
+    """LeRobot's dataloader gives float32 frames in [0, 1] (video decoding and image to_tensor), sims uint8."""
+    policy = _hand_policy()
+    assert policy.select_action({CAM: torch.rand(1, 3, 32, 32)}).shape == (1, 4)
+    policy.reset()
+    assert policy.select_action({CAM: torch.randint(0, 256, (1, 3, 32, 32), dtype=torch.uint8)}).shape == (1, 4)
+
+
+@pytest.mark.parametrize("name", ["/abs/missing/model", "runs/typo", "./runs/x", "runs/a/b/pretrained_model"])
+def test_missing_local_model_folder_is_refused_at_once_offline(name):
+    _plugin()
+    from jopat_rl.lerobot.configuration_jopat import JOPATLeRobotConfig
+    from jopat_rl.lerobot.modeling_jopat import JOPATLeRobotPolicy
+
+    for loader in (JOPATLeRobotPolicy.from_pretrained, JOPATLeRobotConfig.from_pretrained):
+        t0 = time.monotonic()
+        with pytest.raises(FileNotFoundError, match=rf"'{name}': expected a local model folder.*found no such directory"):
+            loader(name)
+        assert time.monotonic() - t0 < 2.0  # no network retries
+    assert not os.path.exists(name)
