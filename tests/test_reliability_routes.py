@@ -68,3 +68,43 @@ def test_missing_local_model_folder_is_refused_at_once_offline(name):
             loader(name)
         assert time.monotonic() - t0 < 2.0  # no network retries
     assert not os.path.exists(name)
+
+
+def test_both_lerobot_routes_build_the_same_model_config(tmp_path, one_thread, caplog):
+    """Issue 25, point 4: on one two-camera, ten-task dataset with state, the recipe
+    (``stages.make_data`` + ``stages.model_config``) and ``lerobot-train``'s ``make_policy`` (the
+    plugin, from the dataset's features and metadata) build the same model: views, state, actions, tasks."""
+    import logging
+
+    from test_lerobot_real import LIBERO_TASKS, _cfg, _tiny_run, make_libero_layout_dataset
+
+    from recipes.common import stages
+
+    root, repo = tmp_path / "libero", "local/libero_goal_lerobot"
+    make_libero_layout_dataset(root, per_task=1)
+    cams = ["observation.images.image", "observation.images.wrist_image"]
+    cfg = _cfg(["data.kind=lerobot", f"+data.repo_id={repo}", f"+data.root={root}",
+                f"+data.camera_key=[{','.join(cams)}]", "+data.state_key=observation.state",
+                "+model.num_views=2", "+model.state_dim=8"] + _tiny_run(tmp_path))
+    data = stages.make_data(cfg, demos=True, videos=False, batch_size=4, progress=False)
+    recipe = stages.model_config(cfg, data)
+
+    _plugin()
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy, make_policy_config
+
+    with caplog.at_level(logging.INFO):
+        policy = make_policy(make_policy_config("jopat", device="cpu", overrides={"depth": 1}),
+                             ds_meta=LeRobotDatasetMetadata(repo, root=root))
+    plugin = policy.jopat_cfg
+    assert policy.config.cameras == cams
+    fields = ("num_views", "state_dim", "action_dim", "task_conditioning", "task_names")
+    assert {f: getattr(plugin, f) for f in fields} == {f: getattr(recipe, f) for f in fields}
+    assert (plugin.num_views, plugin.state_dim, plugin.action_dim, plugin.task_conditioning) == (2, 8, 7, "embedding")
+    assert sorted(plugin.task_names) == sorted(LIBERO_TASKS)
+    assert "follows the dataset" in caplog.text and "state_dim 8" in caplog.text and "over 10 task(s)" in caplog.text
+    # the choices are in the saved config, so a reload builds the same model without the dataset
+    policy.save_pretrained(tmp_path / "p")
+    from jopat_rl.lerobot.modeling_jopat import JOPATLeRobotPolicy
+
+    assert JOPATLeRobotPolicy.from_pretrained(tmp_path / "p").jopat_cfg == plugin

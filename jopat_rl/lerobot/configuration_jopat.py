@@ -75,15 +75,17 @@ class JOPATLeRobotConfig(PreTrainedConfig):
             ``state_dim`` and ``num_views`` come from the features and may not be set here.
         camera_keys: the cameras fed to the model, first = the tracked camera whose frames give the
             future latents and tracks; ``None``: every visual input feature, in their order.
-        use_state: feed ``observation.state`` to the model (``state_dim`` = its width); the paper
-            uses none, which also lets one policy serve a sim env and a real arm whose state differ.
+        use_state: feed ``observation.state`` to the model (``state_dim`` = its width); ``None``
+            (default): when the features have it, as the recipes do with a dataset's state. ``false``
+            is the paper's choice, which also lets one policy serve a sim env and a real arm whose
+            state differ.
         optimizer_*: AdamW settings of LeRobot's training preset (``TrainConfig.paper_finetune``'s).
     """
 
     preset: str = "tiny"
     overrides: dict[str, Any] = field(default_factory=dict)
     camera_keys: list[str] | None = None
-    use_state: bool = False
+    use_state: bool | None = None
 
     # JOPAT normalises actions (and the state) itself, with min/max statistics stored in the world
     # model's buffers (set from the dataset stats at construction); frames go in as uint8. So the
@@ -136,11 +138,39 @@ class JOPATLeRobotConfig(PreTrainedConfig):
             derived["action_dim"] = int(self.action_feature.shape[0])
         if state_dim is None:
             state = self.robot_state_feature
-            derived["state_dim"] = int(state.shape[0]) if self.use_state and state is not None else 0
+            use = self.use_state if self.use_state is not None else state is not None
+            derived["state_dim"] = int(state.shape[0]) if use and state is not None else 0
         if num_views is None and self.input_features:
             derived["num_views"] = max(1, len(self.cameras))
         derived = {k: v for k, v in derived.items() if v is not None}
         return getattr(JOPATConfig, self.preset)(**{**self.overrides, **derived})
+
+    def follow_dataset(self, meta) -> None:
+        """Take from a LeRobot dataset's metadata (``LeRobotDatasetMetadata``) what the recipes take
+        from the same dataset (:func:`recipes.common.stages.task_conditioning`): the state when it has
+        ``observation.state`` and ``use_state`` is not set; for two or more tasks, unless
+        ``overrides`` sets ``task_conditioning``, the learned task embedding over the dataset's task
+        strings in their ``task_index`` order. Names given in ``overrides`` must be the dataset's.
+        What is used is logged; the choices are written into this config (so ``config.json`` keeps them)."""
+        import logging
+
+        names = [str(n) for n in meta.tasks.sort_values("task_index").index] if meta.tasks is not None else []
+        if self.use_state is None:
+            self.use_state = OBS_STATE in meta.features
+        ov = dict(self.overrides)
+        if "task_conditioning" not in ov:
+            ov["task_conditioning"] = "embedding" if len(names) > 1 else "none"
+        if ov["task_conditioning"] != "none":
+            given = list(ov.get("task_names") or [])
+            if given and given != names:
+                raise ValueError(f"policy.overrides task_names {given[:3]}... ({len(given)}) differ from the "
+                                 f"dataset's tasks {names[:3]}... ({len(names)}); leave them out to take the dataset's")
+            ov["task_names"] = names
+        self.overrides = ov
+        c = self.jopat_config()
+        logging.info("policy jopat follows the dataset: cameras %s, state_dim %d (use_state=%s), "
+                     "task_conditioning %s over %d task(s)", self.cameras, c.state_dim, self.use_state,
+                     c.task_conditioning, len(c.task_names))
 
     @property
     def cameras(self) -> list[str]:

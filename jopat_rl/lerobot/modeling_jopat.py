@@ -178,6 +178,8 @@ class JOPATLeRobotPolicy(PreTrainedPolicy):
     Args:
         config: the :class:`JOPATLeRobotConfig` (its ``input_features`` / ``output_features`` set, as
             ``lerobot.policies.factory.make_policy`` does).
+        dataset_meta: the ``LeRobotDatasetMetadata`` ``make_policy`` passes; a new policy follows it
+            (:meth:`JOPATLeRobotConfig.follow_dataset`: the state and the tasks, as the recipes do).
         dataset_stats: LeRobot dataset statistics; ``action`` (and, with ``use_state``,
             ``observation.state``) ``min`` / ``max`` set the world model's normalisers. ``None`` when
             the weights (which hold them) are loaded afterwards.
@@ -186,8 +188,10 @@ class JOPATLeRobotPolicy(PreTrainedPolicy):
     config_class = JOPATLeRobotConfig
     name = "jopat"
 
-    def __init__(self, config: JOPATLeRobotConfig, dataset_stats: dict | None = None, **kwargs):
+    def __init__(self, config: JOPATLeRobotConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs):
         super().__init__(config)
+        if dataset_meta is not None and not config.pretrained_path:  # a new policy: follow the dataset
+            config.follow_dataset(dataset_meta)
         config.validate_features()
         self.jopat_cfg = config.jopat_config()
         self.model = JOPATWorldModel(self.jopat_cfg)
