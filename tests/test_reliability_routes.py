@@ -108,3 +108,42 @@ def test_both_lerobot_routes_build_the_same_model_config(tmp_path, one_thread, c
     from jopat_rl.lerobot.modeling_jopat import JOPATLeRobotPolicy
 
     assert JOPATLeRobotPolicy.from_pretrained(tmp_path / "p").jopat_cfg == plugin
+
+
+def test_lerobot_loads_only_the_frames_the_policy_reads(tmp_path):
+    """``lerobot-train``'s ``make_dataset`` asks, per key, for the tracked camera's clip, the other camera's
+    history and the current state, not a 21-frame clip of every ``observation.*`` key; an unused camera
+    gets its current frame only. The JOPAT batch is the one the full clips gave."""
+    from test_lerobot_real import make_libero_layout_dataset
+
+    _plugin()
+    from lerobot.datasets import factory
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy, make_policy_config
+
+    from jopat_rl.lerobot.modeling_jopat import lerobot_batch_to_jopat
+
+    root, repo = tmp_path / "libero", "local/libero_goal_lerobot"
+    make_libero_layout_dataset(root, per_task=1, T=6)
+    meta = LeRobotDatasetMetadata(repo, root=root)
+    img, wrist = "observation.images.image", "observation.images.wrist_image"
+    cfg = make_policy_config("jopat", device="cpu", overrides={"depth": 1})
+    asked = factory.resolve_delta_timestamps(cfg, meta)  # what make_dataset asks for, before make_policy
+    n = len(cfg.observation_delta_indices)
+    assert {k: len(v) for k, v in asked.items()} == {img: n, wrist: 2, "observation.state": 1, "action": 19}
+    assert asked[wrist] == [-0.1, 0.0] and asked["observation.state"] == [0.0]
+    one = make_policy_config("jopat", device="cpu", overrides={"depth": 1}, camera_keys=[wrist], use_state=False)
+    assert set(factory.resolve_delta_timestamps(one, meta)) == {wrist, "action"}
+
+    policy = make_policy(cfg, ds_meta=meta)
+    full = {k: [i / meta.fps for i in cfg.observation_delta_indices] for k in (img, wrist, "observation.state")}
+    full["action"] = asked["action"]
+    rows = [0, 3, 8]
+    batches = [torch.utils.data.default_collate([LeRobotDataset(repo, root=root, delta_timestamps=d)[i] for i in rows])
+               for d in (asked, full)]
+    tds = [lerobot_batch_to_jopat(b, policy.config, policy.tracker, policy._queries, policy.jopat_cfg) for b in batches]
+    assert set(tds[0].keys()) == set(tds[1].keys())
+    for k in tds[0].keys():
+        torch.testing.assert_close(tds[0][k], tds[1][k], rtol=0, atol=0, msg=k)
+    loss, _ = policy.forward(batches[0])
+    assert torch.isfinite(loss)

@@ -10,7 +10,9 @@ dataset's at training time, the saved ``config.json``'s afterwards). Bad overrid
 order, the optimiser preset (``TrainConfig.paper_finetune``'s AdamW values) and ``use_state``.
 
 Windows come from ``delta_timestamps``: :attr:`observation_delta_indices` fetches the frames
-``t-1 .. t + max(H + 1, H_p)`` of every camera (history, track clip and future frames) and
+``t-1 .. t + max(H + 1, H_p)`` of the tracked camera (history, track clip and future frames), the
+other cameras' history and the current state only (:meth:`JOPATLeRobotConfig.delta_timestamps`, which
+the plugin puts behind LeRobot's ``resolve_delta_timestamps`` for this policy type), and
 :attr:`action_delta_indices` the chunk ``a_{t:t+K-1}``; LeRobot's ``*_is_pad`` flags become
 JOPAT's masks (:mod:`jopat_rl.lerobot.modeling_jopat`).
 
@@ -36,7 +38,7 @@ from typing import Any
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
 from lerobot.optim.optimizers import AdamWConfig
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_PREFIX, OBS_STATE
 
 from jopat_rl.config import JOPATConfig
 
@@ -184,6 +186,33 @@ class JOPATLeRobotConfig(PreTrainedConfig):
         last = max(c.future_offset + c.latent_frames - 1, c.track_horizon)
         return list(range(1 - c.obs_history, last + 1))
 
+    def observation_delta_indices_for(self, key: str, meta=None) -> list[int] | None:
+        """The frames of observation ``key`` the policy reads, for ``delta_timestamps``: the tracked camera's
+        full clip (:attr:`observation_delta_indices`), the other cameras' history ``t-1, t``, the state's
+        current step; ``None`` for a key it does not read (an unused camera, the state without
+        ``use_state``), which LeRobot then loads at the current step only instead of as a 21-frame clip.
+        ``meta`` (the dataset's metadata) stands in for the features before ``make_policy`` sets them."""
+        c = self.jopat_config()
+        cams = self.cameras or (list(meta.camera_keys) if meta is not None else [])
+        if cams and key == cams[0]:
+            return self.observation_delta_indices
+        if key in cams:
+            return list(range(1 - c.obs_history, 1))
+        features = self.input_features or (meta.features if meta is not None else {})
+        use_state = self.use_state if self.use_state is not None else OBS_STATE in features
+        return [0] if key == OBS_STATE and use_state else None
+
+    def delta_timestamps(self, meta) -> dict[str, list[float]] | None:
+        """LeRobot's ``delta_timestamps`` for dataset ``meta``: the action chunk and, per observation key,
+        only the frames the policy reads (:meth:`observation_delta_indices_for`). LeRobot's own
+        ``resolve_delta_timestamps`` gives every ``observation.*`` key the tracked camera's clip."""
+        out = {ACTION: [i / meta.fps for i in self.action_delta_indices]} if ACTION in meta.features else {}
+        for key in meta.features:
+            idx = self.observation_delta_indices_for(key, meta) if key.startswith(OBS_PREFIX) else None
+            if idx is not None:
+                out[key] = [i / meta.fps for i in idx]
+        return out or None
+
     @property
     def action_delta_indices(self) -> list[int]:
         return list(range(self.jopat_config().action_horizon))
@@ -218,3 +247,26 @@ class JOPATLeRobotConfig(PreTrainedConfig):
             if len(s) != 3 or s[0] != 3:
                 raise ValueError(f"camera {k!r}: expected shape (3, H, W), found {s}")
         self.jopat_config()  # the feature dims against the preset and overrides
+
+
+def _per_key_delta_timestamps(resolve):
+    """LeRobot's ``resolve_delta_timestamps`` (``make_dataset``'s, hence ``lerobot-train``'s), but for a JOPAT
+    policy config its :meth:`JOPATLeRobotConfig.delta_timestamps`, per key; LeRobot 0.4.4 has no per-key hook,
+    and every other policy type gets LeRobot's own answer."""
+    def resolve_delta_timestamps(cfg, ds_meta):
+        if isinstance(cfg, JOPATLeRobotConfig):
+            return cfg.delta_timestamps(ds_meta)
+        return resolve(cfg, ds_meta)
+
+    resolve_delta_timestamps.jopat_per_key = True
+    return resolve_delta_timestamps
+
+
+def _install_per_key_delta_timestamps() -> None:
+    from lerobot.datasets import factory
+
+    if not getattr(factory.resolve_delta_timestamps, "jopat_per_key", False):
+        factory.resolve_delta_timestamps = _per_key_delta_timestamps(factory.resolve_delta_timestamps)
+
+
+_install_per_key_delta_timestamps()

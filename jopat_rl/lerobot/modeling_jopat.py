@@ -6,7 +6,8 @@ and acting runs ``JOPATWorldModel.predict``, so a LeRobot-trained policy and a T
 are the same network with the same state dict (under the ``model.`` prefix here).
 
 **From a LeRobot batch to a JOPAT batch** (``forward``). With the config's ``delta_timestamps``
-LeRobot hands every camera as a clip ``[B, n, 3, h, w]`` of the frames ``t-1 .. t + max(H + 1, H_p)``
+LeRobot hands the tracked camera as a clip ``[B, n, 3, h, w]`` of the frames ``t-1 .. t + max(H + 1, H_p)``
+(the other cameras as their history ``t-1, t``, or the same clip)
 (float in ``[0, 1]``; padded past either episode end by repeating the edge frame, flagged by
 ``<camera>_is_pad``) and the actions ``a_{t:t+K-1}`` with ``action_is_pad``. From those:
 
@@ -110,6 +111,20 @@ def _task_index(batch: dict, task_names, n: int, device) -> Tensor:
     return torch.tensor([list(task_names).index(t) for t in tasks], device=device)
 
 
+def _clip(batch: dict, key: str, size: int, lengths: tuple[int, ...]) -> Tensor:
+    """Camera ``key``'s uint8 clip ``[B, n, 3, size, size]``, of one of the lengths ``lengths``: the full
+    observation clip, or, for a camera other than the tracked one, its history alone
+    (:meth:`JOPATLeRobotConfig.observation_delta_indices_for`)."""
+    if key not in batch:
+        raise KeyError(f"key {key!r} is missing from the batch; it has {sorted(batch)}")
+    clip = _to_uint8(batch[key], size, key)
+    if clip.ndim != 5 or clip.shape[1] not in lengths:
+        raise ValueError(f"key {key!r}: expected a clip [B, {' or '.join(map(str, lengths))}, 3, H, W] "
+                         f"(delta_timestamps of observation_delta_indices_for), got {list(batch[key].shape)}; "
+                         f"train through lerobot-train or build the dataset with resolve_delta_timestamps(config, meta)")
+    return clip
+
+
 def lerobot_batch_to_jopat(batch: dict, config: JOPATLeRobotConfig, tracker, queries: Tensor,
                            jopat_cfg: JOPATConfig | None = None) -> TensorDict:
     """A LeRobot training batch (``delta_timestamps`` of ``config``) -> the JOPAT batch that
@@ -121,22 +136,14 @@ def lerobot_batch_to_jopat(batch: dict, config: JOPATLeRobotConfig, tracker, que
     cams = config.cameras
     n = len(config.observation_delta_indices)
     t0 = cfg.obs_history - 1  # the clip index of o_t
-    clips = []
-    for k in cams:
-        if k not in batch:
-            raise KeyError(f"key {k!r} is missing from the batch; it has {sorted(batch)}")
-        clip = _to_uint8(batch[k], cfg.image_size, k)
-        if clip.ndim != 5 or clip.shape[1] != n:
-            raise ValueError(f"key {k!r}: expected a clip [B, {n}, 3, H, W] (delta_timestamps of "
-                             f"observation_delta_indices), got {list(batch[k].shape)}; train through "
-                             f"lerobot-train or build the dataset with resolve_delta_timestamps(config, meta)")
-        clips.append(clip)
+    clips = [_clip(batch, k, cfg.image_size, (n,) if i == 0 else (n, cfg.obs_history)) for i, k in enumerate(cams)]
     main = clips[0]
     b = main.shape[0]
     pad = batch.get(f"{cams[0]}_is_pad")
     pad = torch.zeros(b, n, dtype=torch.bool) if pad is None else pad.bool().cpu()
-    hist = slice(t0 + 1 - cfg.obs_history, t0 + 1)
-    history = torch.stack([c[:, hist] for c in clips], 2) if cfg.num_views > 1 else main[:, hist]
+    # o_{t-1:t}: ending at o_t, the clip index t0 of a full clip, the last of a history-only one
+    hists = [c[:, t0 + 1 - cfg.obs_history:t0 + 1] if c.shape[1] == n else c for c in clips]
+    history = torch.stack(hists, 2) if cfg.num_views > 1 else hists[0]
     H, Fl, Hp = cfg.future_offset, cfg.latent_frames, cfg.track_horizon
     td = {
         K.PIXELS_HISTORY: history,
@@ -165,7 +172,8 @@ def lerobot_batch_to_jopat(batch: dict, config: JOPATLeRobotConfig, tracker, que
             tracks[i], vis[i], tmask[i] = w[K.TRACKS][0], w[K.VISIBILITY][0], w[K.TRACK_MASK][0]
         td.update({K.TRACKS: tracks, K.VISIBILITY: vis, K.TRACK_MASK: tmask})
     if cfg.state_dim > 0:
-        td[K.STATE] = batch[OBS_STATE][:, t0].float()
+        state = batch[OBS_STATE]  # [B, D] or a clip: the full one (o_t at t0) or of the current step alone
+        td[K.STATE] = (state if state.ndim == 2 else state[:, t0] if state.shape[1] == n else state[:, -1]).float()
     if cfg.task_conditioning != "none":
         td[K.TASK_INDEX] = _task_index(batch, cfg.task_names, b, main.device)
     device = action.device
