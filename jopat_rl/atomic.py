@@ -12,8 +12,10 @@ checkpoint manager share.
 
 A folder that must appear whole (a ``save_pretrained`` model directory) goes through
 :func:`atomic_directory`: its files are written into a temp folder beside it, fsynced, and the
-folder is renamed into place, so a killed writer leaves at most a hidden ``.<name>.*.tmp`` folder,
-never a half directory under the real name.
+folder is renamed into place, so a killed writer leaves at most a hidden ``.<name>.<pid>.*.tmp`` folder,
+never a half directory under the real name. A writer killed between moving the old folder aside and
+moving the new one in leaves the old one under its backup name; :func:`recover_directory` (run by the
+next save, and by a reader before it opens the folder) moves it back and sweeps dead writers' temps.
 
 Example:
     >>> import json, tempfile, pathlib
@@ -26,6 +28,7 @@ Example:
 from __future__ import annotations
 
 import contextlib
+import glob
 import os
 import tempfile
 from collections.abc import Iterator
@@ -33,7 +36,7 @@ from pathlib import Path
 from typing import IO
 
 __all__ = ["atomic_write", "atomic_write_text", "atomic_torch_save", "atomic_directory", "pid_alive",
-           "sweep_stale_temps", "temp_owner"]
+           "recover_directory", "sweep_stale_temps", "temp_owner"]
 
 
 @contextlib.contextmanager
@@ -84,10 +87,11 @@ def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
     """Yield an empty temp folder beside ``path``; when the block ends without error, every file in it
     is fsynced and the folder replaces ``path``.
 
-    An existing ``path`` is first renamed aside and removed after the new folder is in place (POSIX
-    renames a folder only over an empty one), so a reader sees the old folder, the new one, or, for
-    the instant between the two renames, none; never a partial one. On error the temp folder is
-    removed and ``path`` is left as it was.
+    An existing ``path`` is first renamed aside (``.<name>.old.<pid>.*.tmp/<name>``) and removed after the
+    new folder is in place (POSIX renames a folder only over an empty one), so a reader sees the old
+    folder, the new one, or, for the instant between the two renames, none; never a partial one. A kill
+    in that instant leaves the old folder under the backup name, which :func:`recover_directory` (run
+    first here) moves back. On error the temp folder is removed and ``path`` is left as it was.
 
     Example:
         >>> import tempfile, pathlib
@@ -103,7 +107,8 @@ def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
     if path.exists() and not path.is_dir():
         raise FileExistsError(f"{path} exists and is not a folder; not replaced")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
+    recover_directory(path)
+    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp"))
     old = None
     try:
         yield tmp
@@ -113,7 +118,7 @@ def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
                     os.fsync(fh.fileno())
         _fsync_dir(tmp)
         if path.exists():
-            old = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.old.", suffix=".tmp"))
+            old = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.old.{os.getpid()}.", suffix=".tmp"))
             os.replace(path, old / path.name)
         os.replace(tmp, path)
         _fsync_dir(path.parent)
@@ -122,6 +127,51 @@ def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
             shutil.rmtree(tmp, ignore_errors=True)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
+
+
+def _directory_temp_owner(temp: Path, name: str) -> int | None:
+    """The writer's pid in an :func:`atomic_directory` temp name ``.<name>.[old.]<pid>.<random>.tmp``;
+    ``None``: the name holds none."""
+    rest = temp.name[len(name) + 2:]
+    rest = rest[4:] if rest.startswith("old.") else rest
+    try:
+        return int(rest.split(".")[0])
+    except ValueError:
+        return None
+
+
+def _dead(pid: int | None) -> bool:
+    return pid != os.getpid() and (pid is None or not pid_alive(pid))
+
+
+def recover_directory(path: str | os.PathLike) -> Path:
+    """Repair what a killed :func:`atomic_directory` left beside ``path``; returns ``path``.
+
+    When ``path`` is missing but a dead writer's backup ``.<name>.old.*.tmp/<name>`` holds the previous
+    folder (the writer was killed between its two renames), that folder is moved back (the newest, if
+    several). Then the dead writers' hidden ``.<name>.*.tmp`` folders are removed; a live writer's are kept.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> d = pathlib.Path(tempfile.mkdtemp()) / "model"
+        >>> (d.parent / ".model.old.999999999.x.tmp" / "model").mkdir(parents=True)  # a kill between renames
+        >>> _ = recover_directory(d)
+        >>> d.is_dir(), [p.name for p in d.parent.iterdir()]
+        (True, ['model'])
+    """
+    import shutil
+
+    path = Path(path)
+    temps = [p for p in path.parent.glob(f".{glob.escape(path.name)}.*.tmp")
+             if p.is_dir() and _dead(_directory_temp_owner(p, path.name))]
+    if not path.exists():
+        backups = [p / path.name for p in temps if p.name.startswith(f".{path.name}.old.") and (p / path.name).is_dir()]
+        if backups:
+            os.replace(max(backups, key=lambda b: b.stat().st_mtime), path)
+            _fsync_dir(path.parent)
+    for p in temps:
+        shutil.rmtree(p, ignore_errors=True)
+    return path
 
 
 def pid_alive(pid: int) -> bool:

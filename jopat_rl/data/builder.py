@@ -129,10 +129,22 @@ def task_names_for(data_tasks: Sequence[str], given: Sequence[str] | None = None
 
 def run_scratch(work_dir: str | os.PathLike) -> Path:
     """A fresh folder for this run's replay-buffer memmaps under ``work_dir/scratch``: runs may share
-    ``work_dir`` (and its track caches), never their buffers."""
+    ``work_dir`` (and its track caches), never their buffers.
+
+    The folder (``run-<pid>-<random>``) is deleted when this process ends; a killed run's, whose owner pid
+    is gone, is swept by the next call (:func:`jopat_rl.atomic.sweep_stale_temps`), a live run's is kept."""
+    import atexit
+    import shutil
+    from functools import partial
+
+    from jopat_rl.atomic import sweep_stale_temps, temp_owner
+
     root = Path(work_dir) / "scratch"
     root.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f"run-{os.getpid()}-", dir=root))
+    sweep_stale_temps(root, "run-*", owner=partial(temp_owner, field=1))
+    scratch = Path(tempfile.mkdtemp(prefix=f"run-{os.getpid()}-", dir=root))
+    atexit.register(shutil.rmtree, scratch, ignore_errors=True)
+    return scratch
 
 
 def _store_frames(part: DataPart) -> int:
