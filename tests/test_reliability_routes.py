@@ -147,3 +147,21 @@ def test_lerobot_loads_only_the_frames_the_policy_reads(tmp_path):
         torch.testing.assert_close(tds[0][k], tds[1][k], rtol=0, atol=0, msg=k)
     loss, _ = policy.forward(batches[0])
     assert torch.isfinite(loss)
+
+
+def test_finetune_on_lerobot_data_says_why_evaluation_is_skipped_and_names_the_model_directory():
+    from types import SimpleNamespace
+
+    from omegaconf import OmegaConf
+
+    from recipes.finetune import utils
+
+    cfg = OmegaConf.create({"eval": {"episodes": 5}})
+    reason = utils.eval_skipped(cfg, SimpleNamespace(info={"kind": "lerobot"}))
+    assert reason.startswith("data.kind=lerobot: this recipe evaluates in Meta-World only")
+    assert utils.eval_skipped(cfg, SimpleNamespace(info={"kind": "metaworld"})) is None
+    assert utils.eval_skipped(OmegaConf.create({"eval": {"episodes": 0}}), SimpleNamespace(info={})) == "eval.episodes=0"
+    lines = utils.training_lines({"steps": 2, "model_ema": "runs/x/model_ema.pt", "model_ema_dir": "runs/x/model_ema"},
+                                 reason)
+    assert lines[0] == f"evaluation skipped: {reason}" and lines[-1].endswith("model directory (from_pretrained): "
+                                                                               "runs/x/model_ema")

@@ -36,9 +36,10 @@ def run(cfg) -> dict:
             return out
         out.update(stages.save_ema(res, run_dir))
         # evaluation and report
-        if cfg.eval.episodes and data.info.get("kind", "metaworld") == "metaworld":
+        skipped = utils.eval_skipped(cfg, data)
+        if skipped is None:
             return utils.evaluate_and_report(cfg, res, data, run_dir, out)
-        return utils.report_training(res, data, run_dir, out)
+        return utils.report_training(res, data, run_dir, out, skipped)
 
 
 if __name__ == "__main__":

@@ -50,11 +50,29 @@ def evaluate_and_report(cfg, res, data, run_dir, out: dict) -> dict:
     return out
 
 
-def report_training(res, data, run_dir, out: dict) -> dict:
-    """Loss curves and metrics.json of a run without evaluation (``eval.episodes=0`` or non-Meta-World data)."""
+def eval_skipped(cfg, data) -> str | None:
+    """Why the run is not evaluated (``None``: it is): ``eval.episodes=0``, or data other than Meta-World's,
+    whose env this recipe does not build."""
+    kind = data.info.get("kind", "metaworld")
+    if not cfg.eval.episodes:
+        return "eval.episodes=0"
+    if kind != "metaworld":
+        return (f"data.kind={kind}: this recipe evaluates in Meta-World only; evaluate the model directory "
+                f"in its own env (docs/lerobot.md: lerobot-eval)")
+    return None
+
+
+def training_lines(out: dict, skipped: str) -> list[str]:
+    """The last lines of a run without evaluation: why, and where the model directory is."""
+    return [f"evaluation skipped: {skipped}",
+            f"finetuned {out['steps']} steps; model directory (from_pretrained): {out['model_ema_dir']}"]
+
+
+def report_training(res, data, run_dir, out: dict, skipped: str) -> dict:
+    """Loss curves and metrics.json of a run without evaluation (:func:`eval_skipped` says why)."""
     from recipes.common.report import plot_loss_curves, write_json
 
     plot_loss_curves({"finetune": res.history}, run_dir / "loss_curves.png")
-    write_json(run_dir / "metrics.json", {**out, "data": data.info})
-    print(f"finetuned {out['steps']} steps; EMA weights in {out['model_ema']}")
+    write_json(run_dir / "metrics.json", {**out, "data": data.info, "eval_skipped": skipped})
+    print("\n".join(training_lines(out, skipped)))
     return out
