@@ -165,3 +165,47 @@ def test_finetune_on_lerobot_data_says_why_evaluation_is_skipped_and_names_the_m
                                  reason)
     assert lines[0] == f"evaluation skipped: {reason}" and lines[-1].endswith("model directory (from_pretrained): "
                                                                                "runs/x/model_ema")
+
+
+def _lerobot_cfg(tmp_path, root, *extra):
+    from test_lerobot_real import _cfg, _tiny_run
+
+    return _cfg(["data.kind=lerobot", "+data.repo_id=local/libero_goal_lerobot", f"+data.root={root}",
+                 "+data.state_key=observation.state", "+model.state_dim=8", *extra] + _tiny_run(tmp_path))
+
+
+def test_recipe_data_errors_are_clean_config_errors(tmp_path):
+    """A camera key the dataset lacks, an empty or partial data.root: RecipeConfigError (exit 2), never a
+    traceback, and no download hint for a local dataset."""
+    import shutil
+
+    from test_lerobot_real import make_libero_layout_dataset
+
+    from recipes.common import stages
+    from recipes.common.recipe_config import RecipeConfigError
+
+    root = tmp_path / "libero"
+    make_libero_layout_dataset(root, per_task=1)
+    cfg = _lerobot_cfg(tmp_path, root, "+data.camera_key=observation.images.nope")
+    with pytest.raises(RecipeConfigError, match=r"data.camera_key .*'observation.images.nope'.* its cameras are"):
+        stages.make_data(cfg, demos=True, videos=False, batch_size=2, progress=False)
+    (tmp_path / "empty").mkdir()
+    partial = tmp_path / "partial"
+    shutil.copytree(root, partial)
+    shutil.rmtree(partial / "data")
+    for folder, lacks in ((tmp_path / "empty", "meta/info.json"), (partial, r"data/\*/\*.parquet")):
+        cfg = _lerobot_cfg(tmp_path, folder, "+data.camera_key=observation.images.image")
+        with pytest.raises(RecipeConfigError, match=rf"data.root: .*lacks \[.*'{lacks}'.*expected a complete LeRobot") as e:
+            stages.make_data(cfg, demos=True, videos=False, batch_size=2, progress=False)
+        assert "download" not in str(e.value)
+
+
+def test_init_from_with_another_number_of_views_is_a_config_error(tmp_path):
+    from jopat_rl import JOPATConfig
+    from jopat_rl.modules import JOPATWorldModel
+    from recipes.common import builders
+    from recipes.common.recipe_config import RecipeConfigError
+
+    JOPATWorldModel(JOPATConfig.tiny(depth=1, action_dim=4)).save(tmp_path / "m.pt")
+    with pytest.raises(RecipeConfigError, match=r"init_from: .*num_views: checkpoint 1 vs model 2.*\+model.num_views"):
+        builders.make_model(JOPATConfig.tiny(depth=1, action_dim=4, num_views=2), init_from=tmp_path / "m.pt")

@@ -132,6 +132,11 @@ def make_model(model_cfg: JOPATConfig, init_from: str | os.PathLike | None = Non
                 f"{action_dim_from} gives {err.model}: finetune on data with {err.checkpoint}-d "
                 f"actions, pretrain again with model.action_dim={err.model}, or set "
                 f"init_from_reinit=[action] to re-initialise the action layers (another robot's actions)") from err
+        except ValueError as err:  # another architecture (num_views, hidden_dim, ...): a config error, not a crash
+            if "written for another model config" not in str(err):
+                raise
+            raise RecipeConfigError(f"init_from: {err}; set the model.* fields it names to the checkpoint's "
+                                    f"(e.g. +model.num_views) or start from a checkpoint of this model") from None
         print("\n".join(report.lines()))
     if demo_actions is not None:
         model.action_norm.fit(demo_actions)
@@ -380,9 +385,7 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
         action_dim = _check_libero_hdf5_model(src, model_cfg, action_dim)
         task_names, task_index = _task_index(src, model_cfg)
     else:
-        src = LeRobotSource(d["repo_id"], d["root"], camera_key=d.get("camera_key"), size=size,
-                            action_key=d.get("action_key", "action"), state_key=d.get("state_key"),
-                            tasks=d.get("tasks"), demos_per_task=d.get("demos_per_task"))
+        src = _open_lerobot(LeRobotSource, d, size)
         name = recipe_source_name(kind, d["repo_id"])
         action_dim = _check_lerobot_model(src, d, model_cfg, action_dim)
         task_names, task_index = _task_index(src, model_cfg)
@@ -391,6 +394,26 @@ def make_folder_data(kind: str, d: dict, model_cfg: JOPATConfig, work_dir, batch
                            action_dim=action_dim, task_names=task_names, progress=progress)
     data.info = _folder_info(kind, src, data, task_names)
     return data
+
+
+def _open_lerobot(source_cls, d: dict, size):
+    """The LeRobot source of ``data.*`` (``d``); a key the dataset lacks or a ``data.root`` that holds no
+    complete dataset is a :class:`RecipeConfigError` (exit 2, no traceback). No download is suggested: the
+    recipe reads local folders only, and a local ``repo_id`` is no hub id."""
+    from recipes.common.recipe_config import RecipeConfigError
+
+    try:
+        return source_cls(d["repo_id"], d["root"], camera_key=d.get("camera_key"), size=size,
+                          action_key=d.get("action_key", "action"), state_key=d.get("state_key"),
+                          tasks=d.get("tasks"), demos_per_task=d.get("demos_per_task"))
+    except KeyError as err:
+        keys = {k: d.get(k) for k in ("camera_key", "action_key", "state_key") if d.get(k) is not None}
+        raise RecipeConfigError(f"data.camera_key / action_key / state_key {keys}: {err.args[0]}") from None
+    except FileNotFoundError as err:
+        found = str(err).split(";")[0]  # what the folder lacks, without the source's download hint
+        raise RecipeConfigError(f"data.root: {found}; expected a complete LeRobot v3 dataset folder (meta/info.json, "
+                                f"meta/episodes/*.parquet, data/*/*.parquet), e.g. one written with "
+                                f"LeRobotDataset.create(...) and finalize()") from None
 
 
 def _folder_part(kind: str, name: str, d: dict, src, model_cfg: JOPATConfig, spec, work_dir, action_free: bool,
