@@ -22,6 +22,8 @@ Example:
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 from tensordict import TensorDictBase
@@ -73,7 +75,9 @@ class MetaWorldExpert(nn.Module):
                 f"key 'state': expected the raw 39-d Meta-World observation [..., 39], got {tuple(state.shape)}"
             )
         flat = state.detach().reshape(-1, 39).cpu().double().numpy()
-        actions = np.stack([np.asarray(self._policy.get_action(o), dtype=np.float32) for o in flat])
+        with warnings.catch_warnings():  # Meta-World's own policies warn on their gains, every step; not a fault
+            warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning)
+            actions = np.stack([np.asarray(self._policy.get_action(o), dtype=np.float32) for o in flat])
         if self.noise > 0:
             actions = actions + self.noise * self._rng.standard_normal(actions.shape)
         actions = np.clip(actions, -1.0, 1.0).astype(np.float32)

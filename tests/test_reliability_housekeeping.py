@@ -86,3 +86,27 @@ def test_the_next_save_recovers_and_sweeps_killed_saves_temps(tmp_path):
     _model(path, "new")
     assert (path / "config.json").read_text() == "new"
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["model", live.name])
+
+
+def test_evaluating_the_scripted_expert_prints_no_spurious_warnings():
+    """``make demo``'s evaluation of the scripted expert: no torchrl FutureWarning about an InitTracker the
+    expert does not need, no Meta-World "Constant(s) may be too high" per step; the episodes are unchanged
+    by the filter (it only hides a message)."""
+    import warnings
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from jopat_rl.envs.metaworld import make_metaworld_env
+    from jopat_rl.evaluation import evaluate
+    from jopat_rl.experts import make_metaworld_expert
+
+    def state_only(task, seed):
+        return make_metaworld_env(task, seed, pixels=False)
+
+    task = "pick-place-v3"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        report = evaluate({task: make_metaworld_expert(task)}, state_only, episodes=2, seeds=[0])
+    texts = [str(w.message) for w in caught]
+    assert not [t for t in texts if "auto_register_policy_transforms" in t], texts
+    assert not [t for t in texts if "may be too high" in t], texts
+    assert report[task].successes == 2

@@ -182,8 +182,11 @@ def _resolve_policy(policy, env: EnvBase):
 def _collect(env: EnvBase, policy, task, episodes: int, frames_per_batch: int, recorder) -> TensorDictBase:
     """The first batch of ``episodes`` complete trajectories of ``policy`` on ``env``; the env is closed after."""
     _check_task_key(env, policy, task)
+    # The env is the one the policy was built for (the JOPAT policy's InitTracker / CatFrames come with it,
+    # make_jopat_policy checks them); torchrl's default would warn that any module policy (a scripted
+    # expert too) "needs" an InitTracker, and from v0.15 append one, changing the env under the policy.
     collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=-1,
-                          trajs_per_batch=episodes, traj_format="cat")
+                          trajs_per_batch=episodes, traj_format="cat", auto_register_policy_transforms=False)
     try:
         return next(iter(collector))
     finally:
