@@ -6,7 +6,8 @@ and acting runs ``JOPATWorldModel.predict``, so a LeRobot-trained policy and a T
 are the same network with the same state dict (under the ``model.`` prefix here).
 
 **From a LeRobot batch to a JOPAT batch** (``forward``). With the config's ``delta_timestamps``
-LeRobot hands every camera as a clip ``[B, n, 3, h, w]`` of the frames ``t-1 .. t + max(H + 1, H_p)``
+LeRobot hands the tracked camera as a clip ``[B, n, 3, h, w]`` of the frames ``t-1 .. t + max(H + 1, H_p)``
+(the other cameras as their history ``t-1, t``, or the same clip)
 (float in ``[0, 1]``; padded past either episode end by repeating the edge frame, flagged by
 ``<camera>_is_pad``) and the actions ``a_{t:t+K-1}`` with ``action_is_pad``. From those:
 
@@ -55,7 +56,7 @@ from torch import Tensor
 
 from jopat_rl import keys as K
 from jopat_rl.config import JOPATConfig
-from jopat_rl.lerobot.configuration_jopat import JOPATLeRobotConfig
+from jopat_rl.lerobot.configuration_jopat import JOPATLeRobotConfig, refuse_missing_local_path
 from jopat_rl.modules.world_model import FROZEN_PREFIX, JOPATWorldModel
 from jopat_rl.tracks.grid import query_grid
 
@@ -64,10 +65,29 @@ __all__ = ["JOPATLeRobotPolicy", "lerobot_batch_to_jopat"]
 _PREFIX = "model."  # the world model's attribute name: its state-dict keys start with it
 
 
+def _check_frame_values(frames: Tensor, key: str) -> None:
+    """Refuse frames that are neither uint8 nor LeRobot's float ``[0, 1]`` (what its dataloader gives):
+    float ``[0, 255]``, ``[-1, 1]``, uint16 or NaN frames would otherwise saturate without a word."""
+    if frames.dtype == torch.uint8:
+        return
+    if not frames.is_floating_point():
+        raise ValueError(f"camera {key!r}: expected uint8 or float frames in [0, 1] (LeRobot's images), "
+                         f"found dtype {frames.dtype}")
+    if frames.numel() == 0:
+        return
+    if not bool(torch.isfinite(frames).all()):
+        raise ValueError(f"camera {key!r}: expected float frames in [0, 1], found NaN or inf values")
+    lo, hi = float(frames.min()), float(frames.max())
+    if lo < 0.0 or hi > 1.0:
+        raise ValueError(f"camera {key!r}: expected float frames in [0, 1] (LeRobot's images), found values "
+                         f"in [{lo:g}, {hi:g}]; give uint8 frames or divide by 255")
+
+
 def _to_uint8(frames: Tensor, size: int, key: str) -> Tensor:
     """LeRobot frames (float ``[0, 1]`` or uint8, ``[..., 3, h, w]``) -> uint8 ``[..., 3, size, size]``."""
     if frames.ndim < 4 or frames.shape[-3] != 3:
         raise ValueError(f"key {key!r}: expected frames [B, (T,) 3, H, W], got {list(frames.shape)}")
+    _check_frame_values(frames, key)
     lead = frames.shape[:-3]
     x = frames.reshape(-1, *frames.shape[-3:])
     if x.dtype != torch.uint8:
@@ -91,6 +111,20 @@ def _task_index(batch: dict, task_names, n: int, device) -> Tensor:
     return torch.tensor([list(task_names).index(t) for t in tasks], device=device)
 
 
+def _clip(batch: dict, key: str, size: int, lengths: tuple[int, ...]) -> Tensor:
+    """Camera ``key``'s uint8 clip ``[B, n, 3, size, size]``, of one of the lengths ``lengths``: the full
+    observation clip, or, for a camera other than the tracked one, its history alone
+    (:meth:`JOPATLeRobotConfig.observation_delta_indices_for`)."""
+    if key not in batch:
+        raise KeyError(f"key {key!r} is missing from the batch; it has {sorted(batch)}")
+    clip = _to_uint8(batch[key], size, key)
+    if clip.ndim != 5 or clip.shape[1] not in lengths:
+        raise ValueError(f"key {key!r}: expected a clip [B, {' or '.join(map(str, lengths))}, 3, H, W] "
+                         f"(delta_timestamps of observation_delta_indices_for), got {list(batch[key].shape)}; "
+                         f"train through lerobot-train or build the dataset with resolve_delta_timestamps(config, meta)")
+    return clip
+
+
 def lerobot_batch_to_jopat(batch: dict, config: JOPATLeRobotConfig, tracker, queries: Tensor,
                            jopat_cfg: JOPATConfig | None = None) -> TensorDict:
     """A LeRobot training batch (``delta_timestamps`` of ``config``) -> the JOPAT batch that
@@ -102,22 +136,14 @@ def lerobot_batch_to_jopat(batch: dict, config: JOPATLeRobotConfig, tracker, que
     cams = config.cameras
     n = len(config.observation_delta_indices)
     t0 = cfg.obs_history - 1  # the clip index of o_t
-    clips = []
-    for k in cams:
-        if k not in batch:
-            raise KeyError(f"key {k!r} is missing from the batch; it has {sorted(batch)}")
-        clip = _to_uint8(batch[k], cfg.image_size, k)
-        if clip.ndim != 5 or clip.shape[1] != n:
-            raise ValueError(f"key {k!r}: expected a clip [B, {n}, 3, H, W] (delta_timestamps of "
-                             f"observation_delta_indices), got {list(batch[k].shape)}; train through "
-                             f"lerobot-train or build the dataset with resolve_delta_timestamps(config, meta)")
-        clips.append(clip)
+    clips = [_clip(batch, k, cfg.image_size, (n,) if i == 0 else (n, cfg.obs_history)) for i, k in enumerate(cams)]
     main = clips[0]
     b = main.shape[0]
     pad = batch.get(f"{cams[0]}_is_pad")
     pad = torch.zeros(b, n, dtype=torch.bool) if pad is None else pad.bool().cpu()
-    hist = slice(t0 + 1 - cfg.obs_history, t0 + 1)
-    history = torch.stack([c[:, hist] for c in clips], 2) if cfg.num_views > 1 else main[:, hist]
+    # o_{t-1:t}: ending at o_t, the clip index t0 of a full clip, the last of a history-only one
+    hists = [c[:, t0 + 1 - cfg.obs_history:t0 + 1] if c.shape[1] == n else c for c in clips]
+    history = torch.stack(hists, 2) if cfg.num_views > 1 else hists[0]
     H, Fl, Hp = cfg.future_offset, cfg.latent_frames, cfg.track_horizon
     td = {
         K.PIXELS_HISTORY: history,
@@ -146,7 +172,8 @@ def lerobot_batch_to_jopat(batch: dict, config: JOPATLeRobotConfig, tracker, que
             tracks[i], vis[i], tmask[i] = w[K.TRACKS][0], w[K.VISIBILITY][0], w[K.TRACK_MASK][0]
         td.update({K.TRACKS: tracks, K.VISIBILITY: vis, K.TRACK_MASK: tmask})
     if cfg.state_dim > 0:
-        td[K.STATE] = batch[OBS_STATE][:, t0].float()
+        state = batch[OBS_STATE]  # [B, D] or a clip: the full one (o_t at t0) or of the current step alone
+        td[K.STATE] = (state if state.ndim == 2 else state[:, t0] if state.shape[1] == n else state[:, -1]).float()
     if cfg.task_conditioning != "none":
         td[K.TASK_INDEX] = _task_index(batch, cfg.task_names, b, main.device)
     device = action.device
@@ -159,6 +186,8 @@ class JOPATLeRobotPolicy(PreTrainedPolicy):
     Args:
         config: the :class:`JOPATLeRobotConfig` (its ``input_features`` / ``output_features`` set, as
             ``lerobot.policies.factory.make_policy`` does).
+        dataset_meta: the ``LeRobotDatasetMetadata`` ``make_policy`` passes; a new policy follows it
+            (:meth:`JOPATLeRobotConfig.follow_dataset`: the state and the tasks, as the recipes do).
         dataset_stats: LeRobot dataset statistics; ``action`` (and, with ``use_state``,
             ``observation.state``) ``min`` / ``max`` set the world model's normalisers. ``None`` when
             the weights (which hold them) are loaded afterwards.
@@ -167,8 +196,10 @@ class JOPATLeRobotPolicy(PreTrainedPolicy):
     config_class = JOPATLeRobotConfig
     name = "jopat"
 
-    def __init__(self, config: JOPATLeRobotConfig, dataset_stats: dict | None = None, **kwargs):
+    def __init__(self, config: JOPATLeRobotConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs):
         super().__init__(config)
+        if dataset_meta is not None and not config.pretrained_path:  # a new policy: follow the dataset
+            config.follow_dataset(dataset_meta)
         config.validate_features()
         self.jopat_cfg = config.jopat_config()
         self.model = JOPATWorldModel(self.jopat_cfg)
@@ -278,6 +309,13 @@ class JOPATLeRobotPolicy(PreTrainedPolicy):
         return td.get(policy.action_keys[0])
 
     # --- files -----------------------------------------------------------------------------------
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *args, **kwargs):
+        """LeRobot's ``from_pretrained``, but a local path that does not exist is refused at once,
+        offline, instead of being sent to the hub as a repo id (see :func:`refuse_missing_local_path`)."""
+        refuse_missing_local_path(pretrained_name_or_path)
+        return super().from_pretrained(pretrained_name_or_path, *args, **kwargs)
+
     def _save_pretrained(self, save_directory: Path) -> None:
         from safetensors.torch import save
 
