@@ -103,7 +103,9 @@ def read_pretrained(directory: str | os.PathLike) -> dict:
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
-    directory = Path(directory)
+    from jopat_rl.atomic import recover_directory
+
+    directory = recover_directory(Path(directory))  # a save killed between its two renames left the old one aside
     if not directory.is_dir():
         raise FileNotFoundError(f"model directory {directory} does not exist")
     cfg_path, w_path = directory / CONFIG_NAME, directory / WEIGHTS_NAME

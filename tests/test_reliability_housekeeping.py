@@ -110,3 +110,22 @@ def test_evaluating_the_scripted_expert_prints_no_spurious_warnings():
     assert not [t for t in texts if "auto_register_policy_transforms" in t], texts
     assert not [t for t in texts if "may be too high" in t], texts
     assert report[task].successes == 2
+
+
+def test_reading_a_model_directory_recovers_a_save_killed_between_its_renames(tmp_path):
+    """The next reader, not only the next save, finds the old model (``read_pretrained`` recovers first)."""
+    import torch
+
+    from jopat_rl import JOPATConfig
+    from jopat_rl.model_directory import read_pretrained
+    from jopat_rl.modules import JOPATWorldModel
+
+    path = tmp_path / "model"
+    torch.manual_seed(0)
+    JOPATWorldModel(JOPATConfig.tiny(depth=1)).save_pretrained(path)
+    aside = tmp_path / f".model.old.{DEAD}.k1.tmp"
+    aside.mkdir()
+    path.rename(aside / "model")  # killed after the old folder was moved aside, before the new one moved in
+    saved = read_pretrained(path)
+    assert saved["config"]["depth"] == 1 and (path / "model.safetensors").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model"]

@@ -192,3 +192,17 @@ def test_a_loss_weight_that_is_no_weight_is_refused(tiny, value):
     cfg, loss = tiny
     with pytest.raises(ValueError, match=r"JOPATLoss: loss weights must be (finite|>= 0), got \{'(lambda_)?track'"):
         JOPATLoss(loss.world_model, lambda_track=value)
+
+
+def test_the_recipes_loss_refuses_windows_cut_for_another_config():
+    """``stages.make_loss`` hands the data's window spec to ``JOPATLoss``: windows of ``future_offset=8`` have the
+    same shapes as those of 16, and only the spec tells them apart."""
+    from types import SimpleNamespace
+
+    from jopat_rl.data.windows import WindowSpec
+    from recipes.common import stages
+
+    model = JOPATWorldModel(JOPATConfig.tiny(depth=1))
+    stages.make_loss(None, model, SimpleNamespace(spec=WindowSpec.from_config(model.cfg)))
+    with pytest.raises(ValueError, match="future_offset: built with 8, the config has 16"):
+        stages.make_loss(None, model, SimpleNamespace(spec=WindowSpec.from_config(JOPATConfig.tiny(future_offset=8))))

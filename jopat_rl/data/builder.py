@@ -62,6 +62,7 @@ class TrainData:
     action_dim: int | None = None
     state_dim: int = 0
     task_names: list[str] | None = None
+    spec: WindowSpec | None = None  # the windows' spec, which the loss checks against its model (JOPATLoss)
 
     def __post_init__(self):
         if self.action_dim is None and self.demo_actions is not None:
@@ -216,4 +217,4 @@ def make_train_data(parts: Sequence[DataPart], spec: WindowSpec, *, grid_size: i
             "video_windows": sum(int(p.batch_size[0]) for p in samples["video"]), "frames": store.size}
     return TrainData(buffer("demo"), buffer("video"), torch.cat(actions) if actions else None, store, info,
                      torch.cat(states) if states else None, action_dim=widths[0] if widths else action_dim,
-                     state_dim=state_dim, task_names=None if task_names is None else list(task_names))
+                     state_dim=state_dim, task_names=None if task_names is None else list(task_names), spec=spec)

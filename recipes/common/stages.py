@@ -213,13 +213,14 @@ def make_finetune_model(cfg, data, init_from=None, dist_info: DistInfo = DistInf
                                init_from_reinit=list(cfg.get("init_from_reinit") or []))
 
 
-def make_loss(cfg, model):
+def make_loss(cfg, model, data=None):
     """The training objective: :class:`~jopat_rl.objectives.JOPATLoss` over ``model``, its coefficients
     (``lambda_action=``, ``lambda_latent=``, ``lambda_track=``, ``lambda_visibility=``) left at their
-    defaults, the parts' loss weights, which the recipes set through ``model.lambda_*``."""
+    defaults, the parts' loss weights, which the recipes set through ``model.lambda_*``; windows cut for
+    another config than the model's (``data.spec``) are refused."""
     from jopat_rl.objectives import JOPATLoss
 
-    return JOPATLoss(model)
+    return JOPATLoss(model, window_spec=getattr(data, "spec", None))
 
 
 def make_sampler(cfg, data, stage: str, train_cfg, dist_info: DistInfo = DistInfo()):
@@ -253,7 +254,7 @@ def pretrain(cfg, data, run_dir: Path, logger=None, dist_info: DistInfo = DistIn
 
     train_cfg = make_train_config(cfg, "pretrain")
     model = make_pretrain_model(cfg, data, dist_info, model_cfg)
-    loss = make_loss(cfg, model)
+    loss = make_loss(cfg, model, data)
     optimizer = make_optimizer(model, train_cfg)
     sampler = make_sampler(cfg, data, "pretrain", train_cfg, dist_info)
     return fit(cfg, "pretrain", model, sampler, train_cfg, run_dir, loss=loss, optimizer=optimizer, logger=logger,
@@ -268,7 +269,7 @@ def finetune(cfg, data, run_dir: Path, init_from=None, logger=None, dist_info: D
 
     train_cfg = make_train_config(cfg, "finetune")
     model = make_finetune_model(cfg, data, init_from, dist_info, model_cfg)
-    loss = make_loss(cfg, model)
+    loss = make_loss(cfg, model, data)
     optimizer = make_optimizer(model, train_cfg)
     sampler = make_sampler(cfg, data, "finetune", train_cfg, dist_info)
     return fit(cfg, "finetune", model, sampler, train_cfg, run_dir, loss=loss, optimizer=optimizer, logger=logger,

@@ -24,7 +24,7 @@ def run(cfg) -> dict:
         # model (from init_from), loss, optimiser
         train_cfg = stages.make_train_config(cfg, "finetune")
         model = stages.make_finetune_model(cfg, data, cfg.init_from, dist_info)
-        loss = stages.make_loss(cfg, model)
+        loss = stages.make_loss(cfg, model, data)
         optimizer = make_optimizer(model, train_cfg)
         # training loop
         sampler = stages.make_sampler(cfg, data, "finetune", train_cfg, dist_info)

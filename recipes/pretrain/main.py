@@ -29,7 +29,7 @@ def run(cfg) -> dict:
         # model, loss, optimiser
         train_cfg = stages.make_train_config(cfg, "pretrain")
         model = stages.make_pretrain_model(cfg, data, dist_info)
-        loss = stages.make_loss(cfg, model)
+        loss = stages.make_loss(cfg, model, data)
         optimizer = make_optimizer(model, train_cfg)
         # training loop
         sampler = stages.make_sampler(cfg, data, "pretrain", train_cfg, dist_info)

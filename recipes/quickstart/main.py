@@ -36,7 +36,7 @@ def run(cfg) -> dict:
           f"({cfg.finetune.steps} steps)")
     train_cfg = stages.make_train_config(cfg, "pretrain")
     model = stages.make_pretrain_model(cfg, data)
-    loss = stages.make_loss(cfg, model)
+    loss = stages.make_loss(cfg, model, data)
     optimizer = make_optimizer(model, train_cfg)
     sampler = stages.make_sampler(cfg, data, "pretrain", train_cfg)
     pre = stages.fit(cfg, "pretrain", model, sampler, train_cfg, run_dir / "pretrain", loss=loss,
@@ -44,7 +44,7 @@ def run(cfg) -> dict:
 
     train_cfg = stages.make_train_config(cfg, "finetune")
     model = stages.make_finetune_model(cfg, data, init_from=pre.checkpoint)
-    loss = stages.make_loss(cfg, model)
+    loss = stages.make_loss(cfg, model, data)
     optimizer = make_optimizer(model, train_cfg)
     sampler = stages.make_sampler(cfg, data, "finetune", train_cfg)
     ft = stages.fit(cfg, "finetune", model, sampler, train_cfg, run_dir / "finetune", loss=loss,
