@@ -204,7 +204,7 @@ def test_multi_task_lerobot_data_turns_the_task_embedding_on_by_default(tmp_path
     assert data.info["task_names"] == order and sorted(order) == sorted(LIBERO_TASKS)
     b = data.sampler("demo")()
     assert torch.equal(b[K.TASK_INDEX], torch.tensor([order.index(written[e]) for e in b["episode"].tolist()]))
-    model_cfg = stages.resolve_task_conditioning(cfg, data, stages.data_shapes(cfg))
+    model_cfg = stages.model_config(cfg, data)
     assert model_cfg.task_conditioning == "embedding" and list(model_cfg.task_names) == order
 
 

@@ -168,7 +168,10 @@ def test_multi_task_data_defaults_to_the_learned_embedding():
     from omegaconf import OmegaConf
 
     from recipes.common.recipe_config import RecipeConfigError
-    from recipes.common.stages import resolve_task_conditioning
+    from recipes.common.stages import task_conditioning
+
+    def resolve_task_conditioning(cfg, data, model_cfg):  # the changes model_config applies, on model_cfg
+        return model_cfg.replace(**task_conditioning(cfg, data, model_cfg.task_conditioning, model_cfg.task_names))
 
     base = JOPATConfig.tiny(depth=1)
     plain = OmegaConf.create({"model": {"preset": "tiny"}})

@@ -320,7 +320,7 @@ def _task_index(src, model_cfg: JOPATConfig):
     """``(task_names, {episode: task_index})`` of a multi-task source, else ``(None, None)``. Every window of
     multi-task data carries its task_index: in ``model.task_names`` when the model names them, else in the
     data's own task order (``src.tasks``), which the data reports (``TrainData.task_names``) so that the stage
-    turns the learned task embedding on (``stages.resolve_task_conditioning``)."""
+    turns the learned task embedding on (``stages.model_config``)."""
     from recipes.common.recipe_config import RecipeConfigError
 
     names = task_names_for(src.tasks, model_cfg.task_names if model_cfg.task_conditioning != "none" else None)

@@ -148,12 +148,6 @@ def task_conditioning(cfg, data, mode: str, task_names) -> dict:
     return {}
 
 
-def resolve_task_conditioning(cfg, data, model_cfg):
-    """``model_cfg`` with its task conditioning resolved against ``data``'s tasks (:func:`task_conditioning`)."""
-    changes = task_conditioning(cfg, data, model_cfg.task_conditioning, model_cfg.task_names)
-    return model_cfg.replace(**changes) if changes else model_cfg
-
-
 def stage_device(cfg, dist_info: DistInfo = DistInfo()) -> torch.device:
     """The recipe's ``device`` (``auto`` when absent) in this process; under torchrun with CUDA,
     ``auto`` / ``cuda`` is ``cuda:LOCAL_RANK`` (:func:`jopat_rl.devices.resolve_device`)."""
