@@ -68,13 +68,8 @@ class VideoFolderSource(EpisodeSource):
         return len(self.files)
 
     def load(self, episode_id: int) -> Episode:
-        if self.fps is not None:
-            native = _native_fps(self.files[episode_id])
-            if native is not None and self.fps > native * (1 + 1e-6):
-                raise ValueError(f"VideoFolderSource fps={self.fps:g} is above the video's own rate {native:g} fps "
-                                 f"({self.files[episode_id]}): the frames would only repeat; pass fps <= {native:g}")
         try:
-            frames, fps = decode_video(self.files[episode_id], fps=self.fps, size=self.size)
+            frames, fps = decode_video(self.files[episode_id], fps=self.fps, size=self.size, refuse_upsampling=True)
         except CorruptVideoError as err:
             raise CorruptVideoError(f"episode {episode_id}: {err}") from err
         data = TensorDict({K.PIXELS: frames}, [frames.shape[0]])
@@ -101,19 +96,6 @@ def _check_size(size):
     if not ok:
         raise ValueError(f"VideoFolderSource size: expected None (native) or (W, H), two integers > 0, got {size!r}")
     return tuple(int(v) for v in size)
-
-
-def _native_fps(path) -> float | None:
-    """The video's declared average frame rate (None when the container does not say); a corrupt
-    file is left to :func:`decode_video`, which names it."""
-    import av
-
-    try:
-        with av.open(str(path)) as c:
-            rate = c.streams.video[0].average_rate if c.streams.video else None
-    except av.error.FFmpegError:
-        return None
-    return float(rate) if rate else None
 
 
 class EpisodeListSource(EpisodeSource):

@@ -55,10 +55,14 @@ def resample_indices(times: np.ndarray, fps: float, start: float | None = None, 
 
 
 def decode_video(path: str | os.PathLike, fps: float | None = None, size: tuple[int, int] | None = None,
-                 start: float | None = None, end: float | None = None) -> tuple[torch.Tensor, float]:
+                 start: float | None = None, end: float | None = None,
+                 refuse_upsampling: bool = False) -> tuple[torch.Tensor, float]:
     """Decode an ordinary video with PyAV into uint8 ``[T, 3, H, W]``, resized to ``size = (W, H)``
     and resampled to ``fps`` (nearest source frame to each target time) between ``start`` and ``end``
-    seconds (inclusive, default: whole video). Returns ``(frames, fps_out)``."""
+    seconds (inclusive, default: whole video). Returns ``(frames, fps_out)``.
+
+    ``refuse_upsampling``: an ``fps`` above the video's declared rate is a ``ValueError`` before any frame is
+    decoded (the nearest-frame resampling would only repeat frames)."""
     import av
 
     frames, times = [], []
@@ -68,6 +72,9 @@ def decode_video(path: str | os.PathLike, fps: float | None = None, size: tuple[
                 raise CorruptVideoError(f"{path}: no video stream")
             stream = c.streams.video[0]
             src_fps = float(stream.average_rate) if stream.average_rate else None
+            if refuse_upsampling and fps is not None and src_fps is not None and fps > src_fps * (1 + 1e-6):
+                raise ValueError(f"VideoFolderSource fps={fps:g} is above the video's own rate {src_fps:g} fps "
+                                 f"({path}): the frames would only repeat; pass fps <= {src_fps:g}")
             declared = int(stream.frames or 0)
             for fr in c.decode(stream):
                 t = float(fr.time) if fr.time is not None else len(times) / (src_fps or 30.0)
